@@ -1,0 +1,1 @@
+"""Radio backends: the only place where serial ports, cflib and zenoh are touched."""

@@ -1,0 +1,1 @@
+"""Estimation cores (relative EKF, network maps): pure, fed by ranging events."""

@@ -1,0 +1,1 @@
+"""Medium access and ranging protocols: pure, sans-I/O cores."""

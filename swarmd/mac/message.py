@@ -1,0 +1,106 @@
+"""The ranging message as a value: what a node broadcasts, independent of any byte layout.
+
+Both codecs (:mod:`swarmd.mac.wire` for swarmd's own format and
+:mod:`swarmd.mac.firmware_wire` for the reference firmware's) translate between
+bytes and these objects, and the protocol cores only ever see these objects.
+
+Sequence numbers are unbounded integers here. On the wire a body unit carries
+only the low 16 bits of the reported sequence number (it always names one of the
+receiver's own recent messages, so the receiver restores the full value with
+:func:`unwrap_seq`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+#: Addresses 0 and 255 are reserved (null and broadcast).
+MIN_ADDRESS = 1
+MAX_ADDRESS = 254
+
+
+@dataclass(frozen=True, slots=True)
+class Stamp:
+    """A 40-bit timestamp together with the sequence number of the message it belongs to."""
+
+    ts: int
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class BodyUnit:
+    """The sender's latest reception from one neighbour: "I heard your message ``seq`` at ``rx_ts``"."""
+
+    #: Neighbour whose message was received.
+    addr: int
+    #: Sequence number of that neighbour's message (possibly only its low 16 bits).
+    seq: int
+    #: RX timestamp of that message, in the *sender's* clock.
+    rx_ts: int
+
+
+@dataclass(frozen=True, slots=True)
+class SenderState:
+    """Odometry of the sender, for relative localization (seed 001 Fig. 4)."""
+
+    #: Horizontal velocity in the sender's own horizontal frame, m/s.
+    vx: float
+    vy: float
+    #: Yaw rate, rad/s.
+    yaw_rate: float
+    #: Height above ground, m.
+    height: float
+
+
+@dataclass(frozen=True, slots=True)
+class Extension:
+    """An optional block this codec version does not interpret, kept as raw bytes."""
+
+    kind: int
+    data: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class RangingMessage:
+    """One broadcast ranging message (SRv2's only message type)."""
+
+    #: Sender address, 1..254.
+    src: int
+    #: Sender's message sequence number, >= 1.
+    seq: int
+    #: TX timestamps of the sender's previous messages, newest first (the k carried stamps).
+    tx_stamps: tuple[Stamp, ...] = ()
+    #: The sender's latest reception from each neighbour it reports.
+    units: tuple[BodyUnit, ...] = ()
+    #: Sender odometry, when the sender shares it.
+    state: SenderState | None = None
+    #: Sender velocity in cm/s as carried by the reference firmware's header (0 when unused).
+    velocity_cms: int = 0
+    #: TDMA slot information (encoded by the TDMA core), opaque here.
+    tdma: bytes | None = None
+    #: Optional blocks of unknown kind, preserved for forwarding.
+    extensions: tuple[Extension, ...] = ()
+    _by_addr: dict[int, BodyUnit] = field(
+        default_factory=dict, init=False, repr=False, compare=False, hash=False
+    )
+
+    def __post_init__(self) -> None:
+        # One index for all receivers of this message: each looks up its own unit.
+        by_addr = self._by_addr
+        for unit in self.units:
+            by_addr.setdefault(unit.addr, unit)
+
+    def report_for(self, addr: int) -> BodyUnit | None:
+        """The body unit addressed to ``addr`` (the first one, as the firmware scans), if any."""
+        return self._by_addr.get(addr)
+
+
+def unwrap_seq(carried: int, reference: int, bits: int = 16) -> int:
+    """Full sequence number for a value carried modulo 2^bits.
+
+    Returns the largest value <= ``reference`` that is congruent to ``carried``.
+    A value that is already a full sequence number within 2^bits of the
+    reference is returned unchanged.
+    """
+    mask = (1 << bits) - 1
+    return reference - ((reference - carried) & mask)
