@@ -13,22 +13,26 @@ receiver's own recent messages, so the receiver restores the full value with
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 #: Addresses 0 and 255 are reserved (null and broadcast).
 MIN_ADDRESS = 1
 MAX_ADDRESS = 254
 
 
-@dataclass(frozen=True, slots=True)
-class Stamp:
-    """A 40-bit timestamp together with the sequence number of the message it belongs to."""
+class Stamp(NamedTuple):
+    """A 40-bit timestamp together with the sequence number of the message it belongs to.
+
+    Stamps and body units are named tuples rather than dataclasses because
+    thousands of them are made per second on the receive path; they are just as
+    immutable and several times cheaper to create.
+    """
 
     ts: int
     seq: int
 
 
-@dataclass(frozen=True, slots=True)
-class BodyUnit:
+class BodyUnit(NamedTuple):
     """The sender's latest reception from one neighbour: "I heard your message ``seq`` at ``rx_ts``"."""
 
     #: Neighbour whose message was received.
@@ -80,19 +84,20 @@ class RangingMessage:
     tdma: bytes | None = None
     #: Optional blocks of unknown kind, preserved for forwarding.
     extensions: tuple[Extension, ...] = ()
-    _by_addr: dict[int, BodyUnit] = field(
-        default_factory=dict, init=False, repr=False, compare=False, hash=False
+    _by_addr: dict[int, BodyUnit] | None = field(
+        default=None, init=False, repr=False, compare=False, hash=False
     )
-
-    def __post_init__(self) -> None:
-        # One index for all receivers of this message: each looks up its own unit.
-        by_addr = self._by_addr
-        for unit in self.units:
-            by_addr.setdefault(unit.addr, unit)
 
     def report_for(self, addr: int) -> BodyUnit | None:
         """The body unit addressed to ``addr`` (the first one, as the firmware scans), if any."""
-        return self._by_addr.get(addr)
+        by_addr = self._by_addr
+        if by_addr is None:
+            # Built on first use and shared by every receiver of this message.
+            by_addr = {}
+            for unit in reversed(self.units):
+                by_addr[unit.addr] = unit
+            object.__setattr__(self, "_by_addr", by_addr)
+        return by_addr.get(addr)
 
 
 def unwrap_seq(carried: int, reference: int, bits: int = 16) -> int:

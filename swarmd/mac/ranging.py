@@ -1,0 +1,441 @@
+"""The swarm ranging node: one per radio, holding a ranging table per neighbour.
+
+:class:`SwarmRanging` is sans-I/O. It is driven by
+
+* :meth:`~SwarmRanging.build_message` -- a local command: make the next message
+  (the runtime or simulator decides *when*, from :meth:`~SwarmRanging.period`);
+* :meth:`~SwarmRanging.tx_done` -- our transmission went out at ``tx_ts``;
+* :meth:`~SwarmRanging.receive` / :meth:`~SwarmRanging.receive_frame` -- a
+  neighbour's message arrived at ``rx_ts``;
+* :meth:`~SwarmRanging.handle_timer` -- the deadline of :meth:`~SwarmRanging.get_timer`
+  passed (neighbour expiry);
+
+each taking ``now`` in seconds of the caller's clock. Results are pulled with
+:meth:`~SwarmRanging.events`. The protocol (``srv2``, ``srv1``, ``srv1-paper``,
+``ieee``) is chosen by name; all four share this node and its event types, so
+any experiment can switch protocol by name.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Protocol as TypingProtocol
+
+from swarmd.mac.dstwr import MAX_TOF_TICKS, Fidelity
+from swarmd.mac.events import (
+    DistanceMeasured,
+    MessageDropped,
+    NeighborAdded,
+    NeighborExpired,
+    NeighborReset,
+    RangingEvent,
+)
+from swarmd.mac.message import (
+    MAX_ADDRESS,
+    MIN_ADDRESS,
+    BodyUnit,
+    RangingMessage,
+    SenderState,
+    Stamp,
+    unwrap_seq,
+)
+from swarmd.mac.srv1_paper import PaperSrv1Table
+from swarmd.mac.srv2 import Mode, RangingTable, TableOptions
+
+
+class ProtocolName(StrEnum):
+    """The ranging protocols, by the names experiments and the CLI use."""
+
+    SRV2 = "srv2"
+    #: The reference code's SRv1 mode (k = 1, no compensatory ranging).
+    SRV1 = "srv1"
+    #: SRv1 as the journal paper describes it (seed 002, spec §7 resolutions).
+    SRV1_PAPER = "srv1-paper"
+    #: Plain DS-TWR rounds in the reference code's IEEE 802.15.4z mode.
+    IEEE = "ieee"
+
+
+class Selection(StrEnum):
+    """Which neighbours' reports ride in a message when they do not all fit."""
+
+    #: Ascending address, as the reference firmware does (starves high addresses).
+    ADDRESS = "address"
+    #: Seed 002 §III-E: most urgent next-expected-delivery time first.
+    BUS_BOARDING = "bus-boarding"
+
+
+@dataclass(frozen=True, slots=True)
+class AdaptivePeriod:
+    """Seed 002 Eq. (6)/(8): P <= e0/(1 - e0) * d / v per neighbour, the node uses the minimum."""
+
+    #: Tolerated relative ToF error caused by motion during one exchange.
+    e0: float = 0.05
+    min_s: float = 0.05
+    max_s: float = 0.5
+    #: Weight of the newest sample in the smoothed closing speed.
+    smoothing: float = 0.3
+
+
+@dataclass(frozen=True, slots=True)
+class RangingConfig:
+    """Settings of one ranging node. Defaults follow the reference firmware (spec §2-§6)."""
+
+    protocol: ProtocolName = ProtocolName.SRV2
+    #: Carried TX stamps; None = the protocol's default (5 for srv2, 1 otherwise).
+    k: int | None = None
+    fidelity: Fidelity = Fidelity.FIXED
+    #: Body units per message at most (24 fit a 256-byte DW3000 frame with k = 5).
+    max_units: int = 24
+    #: Ranging tables at most; a message from a new neighbour is dropped when all are live.
+    max_neighbors: int = 32
+    #: A neighbour silent for this long is expired, s.
+    hold_time_s: float = 3.0
+    #: Own TX stamps remembered (the Tf buffer).
+    tx_history: int = 6
+    selection: Selection = Selection.ADDRESS
+    #: Fire the TX event on every table, not only on those in the body units (spec D3).
+    tx_event_all_tables: bool = False
+    #: Require Rb < Tp < Rr before a compensatory ranging (spec D4).
+    compensatory_order_check: bool = False
+    #: Antenna-delay calibration added to every ToF, ticks (see docs/calibration.md).
+    antenna_delay_correction_ticks: int = 0
+    #: Largest accepted ToF in ``fixed`` fidelity, ticks (2131 = 10 m).
+    max_tof_ticks: int = MAX_TOF_TICKS
+    #: A neighbour's repeat period before any of its messages has been timed, s.
+    default_period_s: float = 0.2
+    #: Seed 002's adaptive period; None keeps the caller's own schedule.
+    adaptive: AdaptivePeriod | None = None
+
+    @property
+    def carried_stamps(self) -> int:
+        if self.k is not None:
+            return self.k
+        return 5 if self.protocol is ProtocolName.SRV2 else 1
+
+    def __post_init__(self) -> None:
+        if self.k is not None and not 1 <= self.k <= 15:
+            raise ValueError(f"k must be 1..15, got {self.k}")
+        if self.tx_history < self.carried_stamps:
+            raise ValueError("tx_history must hold at least k stamps")
+        if self.max_units < 0 or self.max_neighbors < 1:
+            raise ValueError("max_units must be >= 0 and max_neighbors >= 1")
+
+
+class NeighborTable(TypingProtocol):
+    """What the node needs of a per-neighbour table, whatever the protocol."""
+
+    peer: int
+    period: float
+    tn: float
+    expiry: float
+    received: int
+    ranged: int
+    last_rx_time: float | None
+    distance_m: float | None
+    #: Our latest reception from the neighbour.
+    latest_unit: BodyUnit | None
+
+    def report(self) -> BodyUnit | None: ...
+    def on_tx(self, now: float) -> None: ...
+    def on_tx_done(self, stamp: Stamp) -> None: ...
+    def on_message(
+        self,
+        msg: RangingMessage,
+        rx_ts: int,
+        now: float,
+        my_addr: int,
+        lookup_tx: Callable[[int], Stamp | None],
+        unwrap: Callable[[int], int],
+    ) -> DistanceMeasured | None: ...
+
+
+_MODES = {ProtocolName.SRV2: Mode.SRV2, ProtocolName.SRV1: Mode.SRV1, ProtocolName.IEEE: Mode.IEEE}
+
+
+@dataclass(frozen=True, slots=True)
+class NeighborInfo:
+    """A summary of one neighbour, for publishing."""
+
+    peer: int
+    last_heard: float | None
+    received: int
+    ranged: int
+    period_s: float
+    distance_m: float | None
+
+
+class TxHistory:
+    """The Tf buffer: our most recent (TX timestamp, seq) pairs, newest last."""
+
+    __slots__ = ("_by_seq", "_order")
+
+    def __init__(self, size: int) -> None:
+        self._order: deque[Stamp] = deque(maxlen=size)
+        self._by_seq: dict[int, Stamp] = {}
+
+    def append(self, stamp: Stamp) -> None:
+        order = self._order
+        if len(order) == order.maxlen:
+            self._by_seq.pop(order[0].seq, None)
+        order.append(stamp)
+        self._by_seq[stamp.seq] = stamp
+
+    def lookup(self, seq: int) -> Stamp | None:
+        return self._by_seq.get(seq)
+
+    def newest(self, k: int) -> tuple[Stamp, ...]:
+        order = self._order
+        n = len(order)
+        return tuple(order[i] for i in range(n - 1, max(n - k, 0) - 1, -1))
+
+
+@dataclass(slots=True)
+class _Counters:
+    received: int = 0
+    processed: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+    sent: int = 0
+    distances: int = 0
+
+
+class SwarmRanging:
+    """A node's ranging core. See the module docstring for its inputs."""
+
+    def __init__(self, address: int, config: RangingConfig | None = None) -> None:
+        if not MIN_ADDRESS <= address <= MAX_ADDRESS:
+            raise ValueError(f"address must be {MIN_ADDRESS}..{MAX_ADDRESS}, got {address}")
+        self.address = address
+        self.config = config = config or RangingConfig()
+        self._opts = TableOptions(
+            mode=_MODES.get(config.protocol, Mode.SRV1),
+            fidelity=config.fidelity,
+            antenna_delay_correction_ticks=config.antenna_delay_correction_ticks,
+            max_tof_ticks=config.max_tof_ticks,
+            compensatory_order_check=config.compensatory_order_check,
+        )
+        self._k = config.carried_stamps
+        self._paper = config.protocol is ProtocolName.SRV1_PAPER
+        self._tables: dict[int, NeighborTable] = {}
+        self._addresses: list[int] = []  # sorted, for address-order selection
+        self._history = TxHistory(config.tx_history)
+        self._lookup_tx = self._history.lookup
+        self._seq = 0
+        self._events: list[RangingEvent] = []
+        self.counters = _Counters()
+        # Adaptive period: smoothed closing speed per neighbour (m/s) and last (t, d).
+        self._speed: dict[int, float] = {}
+        self._last_range: dict[int, tuple[float, float]] = {}
+
+    # -- outputs ------------------------------------------------------------------------------
+
+    def events(self) -> list[RangingEvent]:
+        """Take the events produced since the last call."""
+        out, self._events = self._events, []
+        return out
+
+    @property
+    def seq(self) -> int:
+        """Sequence number of our last built message (0 before the first)."""
+        return self._seq
+
+    def neighbors(self) -> list[NeighborInfo]:
+        return [
+            NeighborInfo(a, t.last_rx_time, t.received, t.ranged, t.period, t.distance_m)
+            for a in self._addresses
+            for t in (self._tables[a],)
+        ]
+
+    def period(self, default: float) -> float:
+        """The TX period the protocol asks for: Eq. (8) when adaptive, else ``default``."""
+        adaptive = self.config.adaptive
+        if adaptive is None or not self._tables:
+            return default
+        return min(t.period for t in self._tables.values())
+
+    # -- inputs: transmission ---------------------------------------------------------------------
+
+    def build_message(
+        self,
+        now: float,
+        *,
+        seq: int | None = None,
+        state: SenderState | None = None,
+        tdma: bytes | None = None,
+    ) -> RangingMessage:
+        """Make our next message and fire the TX event on the tables it reports to.
+
+        ``seq`` overrides the next sequence number (trace replay follows the
+        recorded numbering); it must be larger than the previous one. Call
+        :meth:`tx_done` once the radio reports the TX timestamp.
+        """
+        if seq is None:
+            seq = self._seq + 1
+        elif seq <= self._seq:
+            raise ValueError(f"seq {seq} does not follow {self._seq}")
+        self._seq = seq
+        units: list[BodyUnit] = []
+        limit = self.config.max_units
+        tables = self._tables
+        if self.config.selection is Selection.BUS_BOARDING:
+            order: Iterable[NeighborTable] = sorted(tables.values(), key=_urgency)
+        else:
+            order = [tables[a] for a in self._addresses]
+        for table in order:
+            if len(units) >= limit:
+                break
+            unit = table.report()
+            if unit is not None:
+                units.append(unit)
+                table.on_tx(now)
+        if self.config.tx_event_all_tables:
+            reported = {u.addr for u in units}
+            for table in tables.values():
+                if table.peer not in reported:
+                    table.on_tx(now)
+        self.counters.sent += 1
+        return RangingMessage(
+            src=self.address,
+            seq=seq,
+            tx_stamps=self._history.newest(self._k),
+            units=tuple(units),
+            state=state,
+            tdma=tdma,
+        )
+
+    def tx_done(self, seq: int, tx_ts: int, now: float) -> None:
+        """Our message ``seq`` left the antenna at ``tx_ts`` (our radio's clock)."""
+        stamp = Stamp(tx_ts, seq)
+        self._history.append(stamp)
+        if self._paper:
+            for table in self._tables.values():
+                table.on_tx_done(stamp)
+
+    # -- inputs: reception ------------------------------------------------------------------------
+
+    def receive_frame(self, data: bytes, rx_ts: int, now: float) -> None:
+        """Decode a frame in swarmd's wire format and process it; malformed frames are dropped."""
+        from swarmd.mac.wire import DecodeError, decode
+
+        try:
+            msg = decode(data)
+        except DecodeError as exc:
+            self.counters.received += 1
+            self._drop(now, 0, f"malformed:{exc.reason}")
+            return
+        self.receive(msg, rx_ts, now)
+
+    def receive(self, msg: RangingMessage, rx_ts: int, now: float) -> None:
+        """Process a neighbour's message received at ``rx_ts`` (our radio's clock)."""
+        counters = self.counters
+        counters.received += 1
+        src = msg.src
+        if src == self.address:
+            self._drop(now, src, "own-address")
+            return
+        table = self._tables.get(src)
+        if table is None:
+            table = self._add_table(src, now)
+            if table is None:
+                self._drop(now, src, "table-full")
+                return
+        else:
+            last = table.latest_unit
+            if last is not None and msg.seq <= last.seq:
+                if msg.seq == last.seq:
+                    self._drop(now, src, "duplicate")
+                    return
+                # The neighbour restarted: its sequence numbers began again.
+                self._remove_table(src)
+                self._events.append(NeighborReset(now, src))
+                new = self._add_table(src, now)
+                assert new is not None  # a slot was just freed
+                table = new
+        last_rx = table.last_rx_time
+        if last_rx is not None and self.config.adaptive is None:
+            gap = now - last_rx
+            if gap > 0:
+                table.period += 0.2 * (gap - table.period)
+        table.expiry = now + self.config.hold_time_s
+        table.received += 1
+        counters.processed += 1
+        result = table.on_message(msg, rx_ts, now, self.address, self._lookup_tx, self._unwrap)
+        if result is not None:
+            table.ranged += 1
+            counters.distances += 1
+            self._events.append(result)
+            if self.config.adaptive is not None:
+                self._adapt(table, result)
+
+    # -- inputs: timer ----------------------------------------------------------------------------
+
+    def get_timer(self) -> float | None:
+        """The earliest neighbour expiry, or None without neighbours."""
+        if not self._tables:
+            return None
+        return min(t.expiry for t in self._tables.values())
+
+    def handle_timer(self, now: float) -> None:
+        """Expire every neighbour silent for the hold time."""
+        for peer in [a for a, t in self._tables.items() if t.expiry <= now]:
+            self._remove_table(peer)
+            self._events.append(NeighborExpired(now, peer))
+
+    # -- internals --------------------------------------------------------------------------------
+
+    def _unwrap(self, carried: int) -> int:
+        return unwrap_seq(carried, self._seq)
+
+    def _drop(self, now: float, src: int, reason: str) -> None:
+        dropped = self.counters.dropped
+        dropped[reason] = dropped.get(reason, 0) + 1
+        self._events.append(MessageDropped(now, src, reason))
+
+    def _add_table(self, peer: int, now: float) -> NeighborTable | None:
+        if len(self._tables) >= self.config.max_neighbors:
+            self.handle_timer(now)
+            if len(self._tables) >= self.config.max_neighbors:
+                return None
+        period = self.config.default_period_s
+        table: NeighborTable
+        if self._paper:
+            table = PaperSrv1Table(peer, self._opts, period=period)
+        else:
+            table = RangingTable(peer, self._opts, period=period)
+        self._tables[peer] = table
+        bisect.insort(self._addresses, peer)
+        self._events.append(NeighborAdded(now, peer))
+        return table
+
+    def _remove_table(self, peer: int) -> None:
+        del self._tables[peer]
+        self._addresses.remove(peer)
+        self._speed.pop(peer, None)
+        self._last_range.pop(peer, None)
+
+    def _adapt(self, table: NeighborTable, result: DistanceMeasured) -> None:
+        """Seed 002 Eq. (6): the period this neighbour needs, from distance and closing speed."""
+        adaptive = self.config.adaptive
+        assert adaptive is not None
+        peer, now, d = result.peer, result.t, result.distance_m
+        previous = self._last_range.get(peer)
+        self._last_range[peer] = (now, d)
+        if previous is None or now <= previous[0]:
+            return
+        speed = abs(d - previous[1]) / (now - previous[0])
+        smoothed = self._speed.get(peer, speed)
+        smoothed += adaptive.smoothing * (speed - smoothed)
+        self._speed[peer] = smoothed
+        if smoothed <= 0:
+            period = adaptive.max_s
+        else:
+            period = adaptive.e0 / (1 - adaptive.e0) * d / smoothed
+        table.period = min(max(period, adaptive.min_s), adaptive.max_s)
+
+
+def _urgency(table: NeighborTable) -> tuple[float, int]:
+    return (table.tn, table.peer)
+
