@@ -1,0 +1,1 @@
+"""Discrete-event simulation of UWB swarms: clocks, radio medium, scenarios."""

@@ -1,0 +1,108 @@
+"""Properties of the ranging core on ideal static swarms (issue: exactness within 1 tick)."""
+
+from __future__ import annotations
+
+import random
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from swarmd.mac.dstwr import METRES_PER_TICK
+from swarmd.mac.events import RangingKind
+from swarmd.mac.ranging import ProtocolName, RangingConfig
+
+from tests.mac.harness import Swarm
+
+
+def _random_swarm(rng: random.Random, n: int, config: RangingConfig, drift: float) -> Swarm:
+    positions = {
+        a: (rng.uniform(0, 6), rng.uniform(0, 6), rng.uniform(0, 2)) for a in range(1, n + 1)
+    }
+    offsets = {a: rng.randrange(1 << 40) for a in positions}
+    drifts = {a: rng.uniform(-drift, drift) for a in positions}
+    return Swarm(positions, config, offsets=offsets, drift_ppm=drifts)
+
+
+def _run(swarm: Swarm, rng: random.Random, k: int, duration: float, loss: float) -> None:
+    """Random periods 40..80 ms; each receiver loses at most k-1 consecutive frames of a sender."""
+    nxt = {a: rng.uniform(0, 0.08) for a in swarm.nodes}
+    streak = {(a, b): 0 for a in swarm.nodes for b in swarm.nodes if a != b}
+    while True:
+        sender = min(nxt, key=nxt.__getitem__)
+        t = nxt[sender]
+        if t > duration:
+            break
+        lost = []
+        for rx in swarm.nodes:
+            if rx == sender:
+                continue
+            if streak[(sender, rx)] < k - 1 and rng.random() < loss:
+                streak[(sender, rx)] += 1
+                lost.append(rx)
+            else:
+                streak[(sender, rx)] = 0
+        swarm.tx(sender, t, lost)
+        nxt[sender] = t + rng.uniform(0.04, 0.08)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(2, 6),
+    k=st.integers(2, 6),
+    loss=st.floats(0.0, 0.5),
+    protocol=st.sampled_from([ProtocolName.SRV2, ProtocolName.SRV1, ProtocolName.IEEE]),
+)
+def test_distances_exact_within_one_tick(
+    seed: int, n: int, k: int, loss: float, protocol: ProtocolName
+) -> None:
+    rng = random.Random(seed)
+    config = RangingConfig(protocol=protocol, k=k)
+    swarm = _random_swarm(rng, n, config, drift=0.0)
+    _run(swarm, rng, k, duration=3.0, loss=loss)
+    assert swarm.distances, "an ideal swarm must range"
+    for node, d in swarm.distances:
+        true_tof = swarm.distance(node, d.peer) / METRES_PER_TICK
+        assert abs(d.tof_ticks - true_tof) <= 1.0, (node, d)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), loss=st.floats(0.0, 0.4))
+def test_drift_20ppm_at_10m_within_2cm(seed: int, loss: float) -> None:
+    rng = random.Random(seed)
+    config = RangingConfig(k=5)
+    positions = {1: (0.0, 0.0, 0.0), 2: (9.9, 0.0, 0.0), 3: (0.0, 9.9, 0.0)}
+    offsets = {a: rng.randrange(1 << 40) for a in positions}
+    drifts = {a: rng.choice([-20.0, 20.0]) * rng.uniform(0.5, 1.0) for a in positions}
+    swarm = Swarm(positions, config, offsets=offsets, drift_ppm=drifts)
+    _run(swarm, rng, 5, duration=5.0, loss=loss)
+    kinds = {d.kind for _, d in swarm.distances}
+    assert RangingKind.REGULAR in kinds
+    for node, d in swarm.distances:
+        assert abs(d.distance_m - swarm.distance(node, d.peer)) <= 0.02, (node, d)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), run_length=st.integers(3, 12), k=st.integers(3, 6))
+def test_lemma1_one_compensatory_per_inconsistent_duration(
+    seed: int, run_length: int, k: int
+) -> None:
+    """Seed 000 Lemma 1: Y sends ``run_length`` >= 3 messages while A is silent -> one compensatory."""
+    rng = random.Random(seed)
+    swarm = Swarm(
+        {1: (0.0, 0.0, 0.0), 2: (rng.uniform(0.5, 9.0), 0.0, 0.0)},
+        RangingConfig(k=k),
+        offsets={1: rng.randrange(1 << 40), 2: rng.randrange(1 << 40)},
+    )
+    t = 0.0
+    for _ in range(6):  # consistent alternation, ending with Y's message: regular rangings
+        for sender in (1, 2):
+            t += 0.05
+            swarm.tx(sender, t)
+    before = len(swarm.distances)
+    assert swarm.distances[-1][1].kind is RangingKind.REGULAR
+    for _ in range(run_length):  # the inconsistent duration: only Y transmits, no new report
+        t += 0.05
+        swarm.tx(2, t)
+    during = [d for node, d in swarm.distances[before:] if node == 1]
+    assert [d.kind for d in during] == [RangingKind.COMPENSATORY]
