@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, TextIO
 
 if TYPE_CHECKING:
     from swarmd.mac.ranging import RangingConfig
+    from swarmd.sim.scenario import Scenario
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -86,6 +87,62 @@ def cmd_replay(args: argparse.Namespace, out: TextIO) -> int:
     return EXIT_OK
 
 
+def _load_scenario(path: str) -> Scenario:
+    from swarmd.sim.scenario import ScenarioError, load_scenario
+
+    try:
+        return load_scenario(Path(path))
+    except ScenarioError as exc:
+        raise InputError(str(exc)) from exc
+
+
+def cmd_sim(args: argparse.Namespace, out: TextIO) -> int:
+    from swarmd.mac.ranging import ProtocolName
+    from swarmd.progress import progress_bar
+    from swarmd.sim.engine import Simulation
+    from swarmd.trace import write_jsonl
+
+    scenario = _load_scenario(args.scenario)
+    if args.duration is not None and args.duration <= 0:
+        raise InputError("--duration must be > 0")
+    sim = Simulation(
+        scenario,
+        seed=args.seed,
+        protocol=ProtocolName(args.protocol) if args.protocol else None,
+        duration_s=args.duration,
+        record_trace=args.trace is not None,
+    )
+    with progress_bar(sim.duration, "simulating", unit="s", enabled=not args.quiet) as bar:
+        result = sim.run(progress=bar)
+    if args.no_timing:
+        del result["timing"]
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    if args.trace:
+        write_jsonl(sim.trace_records(), args.trace)
+    totals = result["totals"]
+    out.write(
+        f"{scenario.name}: {result['nodes']} nodes, {sim.duration:g} s, {result['protocol']}: "
+        f"reception rate {totals['reception_rate']:.3f}, ranging rate {totals['ranging_rate']:.3f}, "
+        f"{totals['distances']['total']} distances -> {args.out}\n"
+    )
+    return EXIT_OK
+
+
+def cmd_experiment(args: argparse.Namespace, out: TextIO) -> int:
+    from swarmd.sim.experiments import EXPERIMENTS, run_experiment
+
+    if args.name not in EXPERIMENTS:
+        raise InputError(f"unknown experiment {args.name!r}; one of: {', '.join(EXPERIMENTS)}")
+    if args.runs is not None and args.runs < 1:
+        raise InputError("--runs must be >= 1")
+    path = run_experiment(
+        args.name, Path(args.out), runs=args.runs, seed=args.seed, quick=args.quick,
+        progress=not args.quiet,
+    )  # fmt: skip
+    out.write(f"{args.name}: {path}\n")
+    return EXIT_OK
+
+
 def cmd_demo(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.demo import run_offline_demo
 
@@ -123,6 +180,50 @@ def build_parser() -> argparse.ArgumentParser:
     _add_ranging_options(p)
     p.add_argument("--summary", metavar="FILE", help="write per-pair counts and errors as JSON")
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser(
+        "sim",
+        help="simulate a scenario file",
+        description="Run a scenario (TOML, see configs/scenarios/) in the discrete-event "
+        "simulator and write its result as JSON: per ordered pair frames sent, received, "
+        "distances by kind and error against truth; totals; wall time.",
+    )
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--out", required=True, metavar="RESULT.json", help="result file")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--duration", type=float, default=None, help="override the duration, s")
+    p.add_argument(
+        "--protocol", choices=["srv2", "srv1", "srv1-paper", "ieee"], default=None,
+        help="override the scenario's ranging protocol",
+    )  # fmt: skip
+    p.add_argument(
+        "--trace", metavar="TRACE.jsonl", default=None,
+        help="also write the delivery trace (replayable with 'swarmd replay')",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-timing", action="store_true",
+        help="leave wall-clock figures out, so the same seed gives a byte-identical file",
+    )  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser(
+        "experiment",
+        help="reproduce a paper's table or figure",
+        description="Run a named experiment and write DIR/result.json "
+        '({"experiment": NAME, "rows": [...]}) and DIR/NAME.png. '
+        "Experiments: table1-reception, fig13-density, fig10-mismatch, accuracy-motion, "
+        "bus-boarding (see docs/experiments.md).",
+    )
+    p.add_argument("name", help="experiment name")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--runs", type=int, default=None, help="runs per point (default: per experiment)")
+    p.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
+    p.add_argument(
+        "--quick", action="store_true", help="short runs, for tests and a first look"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser(
         "demo",

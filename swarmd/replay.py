@@ -2,19 +2,22 @@
 
 Only timing and delivery come from the trace (spec §7): every node builds its
 own messages from its own state at each of its TX times, so different protocols
-can be compared fairly on the same trace. Records are processed in time order;
-a transmission is built first, then delivered at once to every receiver that
-heard it.
+can be compared fairly on the same trace. Records are processed in time order:
+a transmission is built from the sender's state at its TX time, and each
+receiver processes it at the trace's processing time for it (``rx_t``, default
+the TX time), always before anything that receiver transmits later.
 """
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 from swarmd.mac.events import DistanceMeasured, RangingKind
+from swarmd.mac.message import RangingMessage
 from swarmd.mac.ranging import RangingConfig, SwarmRanging
 from swarmd.trace import TraceRecord
 
@@ -88,6 +91,9 @@ class Replay:
         self.nodes: dict[int, SwarmRanging] = {}
         self.pairs: dict[tuple[int, int], PairStats] = {}
         self._sent: dict[int, int] = {}
+        # Receptions waiting to be processed: (time, order, receiver, message, rx stamp, truth).
+        self._pending: list[tuple[float, int, int, RangingMessage, int, float | None]] = []
+        self._order = 0
 
     def node(self, addr: int) -> SwarmRanging:
         node = self.nodes.get(addr)
@@ -101,25 +107,40 @@ class Replay:
             stats = self.pairs[(node, peer)] = PairStats()
         return stats
 
-    def feed(self, record: TraceRecord) -> list[ReplayDistance]:
-        """Process one transmission and its receptions; returns the distances it completed."""
+    def run(self, records: Iterable[TraceRecord]) -> Iterator[ReplayDistance]:
+        """Replay the records in order, yielding distances as they are computed."""
+        for record in records:
+            yield from self._process_until(record.t)
+            self._transmit(record)
+        yield from self._process_until(math.inf)
+
+    def _transmit(self, record: TraceRecord) -> None:
         now = record.t
         sender = self.node(record.src)
         sender.handle_timer(now)
+        sender.events()  # expiry events are not part of the output
         msg = sender.build_message(now, seq=record.seq)
         if record.tx_ts is not None:
             sender.tx_done(record.seq, record.tx_ts, now)
         self._sent[record.src] = self._sent.get(record.src, 0) + 1
-        out: list[ReplayDistance] = []
         truth = record.truth or {}
-        for addr in sorted(record.rx):
+        for addr, rx_ts in record.rx.items():
+            self._order += 1
+            heapq.heappush(
+                self._pending,
+                (record.processed_at(addr), self._order, addr, msg, rx_ts, truth.get(addr)),
+            )
+
+    def _process_until(self, t: float) -> Iterator[ReplayDistance]:
+        """Process every reception due by ``t``, before anything transmits at ``t``."""
+        pending = self._pending
+        while pending and pending[0][0] <= t:
+            when, _, addr, msg, rx_ts, true_d = heapq.heappop(pending)
             receiver = self.node(addr)
-            receiver.receive(msg, record.rx[addr], now)
-            self._pair(addr, record.src).received += 1
+            receiver.receive(msg, rx_ts, when)
+            self._pair(addr, msg.src).received += 1
             for event in receiver.events():
                 if isinstance(event, DistanceMeasured):
-                    true_d = truth.get(addr)
-                    out.append(ReplayDistance(now, addr, event, true_d))
                     stats = self._pair(addr, event.peer)
                     if event.kind is RangingKind.REGULAR:
                         stats.regular += 1
@@ -127,12 +148,7 @@ class Replay:
                         stats.compensatory += 1
                     if true_d is not None:
                         stats.errors.append(true_d - event.distance_m)
-        sender.events()  # expiry events of the sender are not part of the output
-        return out
-
-    def run(self, records: Iterable[TraceRecord]) -> Iterator[ReplayDistance]:
-        for record in records:
-            yield from self.feed(record)
+                    yield ReplayDistance(when, addr, event, true_d)
 
     def summary(self) -> dict[str, Any]:
         """Per ordered pair "node<-peer": frames, distances by kind, error vs truth."""

@@ -11,7 +11,10 @@ Two on-disk formats are read:
 
       {"t": 0.0123, "src": 1, "seq": 1, "tx_ts": 123, "rx": {"2": 456}, "truth": {"2": 3.1}}
 
-  ``truth`` is optional. ``tx_ts`` may be ``null``: that is *only* the "unknown"
+  ``truth`` is optional. ``rx_t`` is optional too: ``{"<addr>": <s>}``, the true
+  time at which each receiver *processed* the frame, when that is later than ``t``
+  (a simulated receive queue); without it, receptions are processed at ``t``.
+  ``tx_ts`` may be ``null``: that is *only* the "unknown"
   case of a trace reconstructed from a sniffer log (a message whose TX time no
   later message reported), never "not transmitted".
 * ``sniffer-csv``: the AdHocUWB sniffer log (``raw_sensor_data.csv``), from which the
@@ -87,16 +90,29 @@ class TraceRecord:
     rx: Mapping[int, int]
     #: Receiver/peer address -> true distance at ``t``, m (synthetic traces only).
     truth: Mapping[int, float] | None = None
+    #: Receiver address -> true time the receiver processed the frame (>= t); receivers
+    #: not listed process it at ``t``.
+    rx_t: Mapping[int, float] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rx", _freeze(self.rx))
         if self.truth is not None:
             object.__setattr__(self, "truth", _freeze(self.truth))
+        if self.rx_t is not None:
+            object.__setattr__(self, "rx_t", _freeze(self.rx_t))
+
+    def processed_at(self, addr: int) -> float:
+        """When receiver ``addr`` processed this frame."""
+        return self.t if self.rx_t is None else self.rx_t.get(addr, self.t)
 
     def __reduce__(self) -> tuple[type[TraceRecord], tuple[Any, ...]]:
         # mappingproxy cannot be pickled or deep-copied; rebuild from plain dicts.
         truth = None if self.truth is None else dict(self.truth)
-        return (TraceRecord, (self.t, self.src, self.seq, self.tx_ts, dict(self.rx), truth))
+        rx_t = None if self.rx_t is None else dict(self.rx_t)
+        return (
+            TraceRecord,
+            (self.t, self.src, self.seq, self.tx_ts, dict(self.rx), truth, rx_t),
+        )
 
 
 def _check_addr(value: int, what: str) -> None:
@@ -134,6 +150,12 @@ def check_record(rec: TraceRecord) -> None:
                 raise ValueError(f"truth: distance of sender {addr} to itself")
             if not (math.isfinite(dist) and dist >= 0.0):
                 raise ValueError(f"truth[{addr}]: distance {dist!r} is not finite and >= 0")
+    if rec.rx_t is not None:
+        for addr, when in rec.rx_t.items():
+            if addr not in rec.rx:
+                raise ValueError(f"rx_t[{addr}]: receiver not in rx")
+            if not (math.isfinite(when) and when >= rec.t):
+                raise ValueError(f"rx_t[{addr}]: {when!r} is not finite and >= t")
 
 
 class _OrderCheck:
@@ -157,7 +179,7 @@ class _OrderCheck:
 
 # --------------------------------------------------------------------------- JSON lines
 
-_KEYS = frozenset({"t", "src", "seq", "tx_ts", "rx", "truth"})
+_KEYS = frozenset({"t", "src", "seq", "tx_ts", "rx", "truth", "rx_t"})
 _REQUIRED = ("t", "src", "seq", "tx_ts", "rx")
 _ADDR_KEY = re.compile(r"[1-9][0-9]{0,2}")
 
@@ -216,6 +238,12 @@ def _parse_line(text: str) -> TraceRecord:
         if truth_raw is None
         else {a: _as_float(v, f"truth[{a}]") for a, v in _as_addr_map(truth_raw, "truth").items()}
     )
+    rx_t_raw = obj.get("rx_t")
+    rx_t = (
+        None
+        if rx_t_raw is None
+        else {a: _as_float(v, f"rx_t[{a}]") for a, v in _as_addr_map(rx_t_raw, "rx_t").items()}
+    )
     rec = TraceRecord(
         t=_as_float(obj["t"], "t"),
         src=_as_int(obj["src"], "src"),
@@ -223,6 +251,7 @@ def _parse_line(text: str) -> TraceRecord:
         tx_ts=None if tx_raw is None else _as_int(tx_raw, "tx_ts"),
         rx=rx,
         truth=truth,
+        rx_t=rx_t,
     )
     check_record(rec)
     return rec
@@ -266,6 +295,9 @@ def _format_record(rec: TraceRecord) -> str:
     if rec.truth is not None:
         truth = ",".join(f'"{a}":{float(d)!r}' for a, d in sorted(rec.truth.items()))
         line += f',"truth":{{{truth}}}'
+    if rec.rx_t is not None:
+        rx_t = ",".join(f'"{a}":{float(w)!r}' for a, w in sorted(rec.rx_t.items()))
+        line += f',"rx_t":{{{rx_t}}}'
     return line + "}\n"
 
 

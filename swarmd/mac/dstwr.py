@@ -56,12 +56,6 @@ def ts(value: int) -> int:
     return value & TS_MASK
 
 
-def _div_trunc(num: int, den: int) -> int:
-    """Signed integer division truncating toward zero, as C's int64 division does."""
-    q = abs(num) // abs(den)
-    return q if (num >= 0) == (den > 0) else -q
-
-
 def tof_from_durations(round1: int, reply1: int, round2: int, reply2: int) -> int | None:
     """Exact DS-TWR ToF in ticks from the four durations (all already wrap-reduced).
 
@@ -75,7 +69,9 @@ def tof_from_durations(round1: int, reply1: int, round2: int, reply2: int) -> in
         return None
     d1 = round1 - reply1
     d2 = round2 - reply2
-    return _div_trunc(d1 * reply2 + d2 * reply1 + d1 * d2, den)
+    num = d1 * reply2 + d2 * reply1 + d1 * d2
+    # C's int64 division truncates toward zero (den > 0 here: durations are >= 0).
+    return num // den if num >= 0 else -(-num // den)
 
 
 def tof_ticks(tp: int, rp: int, tr: int, rr: int, tf: int, rf: int) -> int | None:
@@ -86,7 +82,8 @@ def tof_ticks(tp: int, rp: int, tr: int, rr: int, tf: int, rf: int) -> int | Non
     roles: ``tof_ticks(Tb, Rb, Tp, Rp, Tr, Rr)`` with the sides swapped, see
     :func:`compensatory_tof_ticks`.
     """
-    return tof_from_durations(delta(rr, tp), delta(tr, rp), delta(rf, tr), delta(tf, rr))
+    m = TS_MASK  # inlined delta(): this runs on every ranging
+    return tof_from_durations((rr - tp) & m, (tr - rp) & m, (rf - tr) & m, (tf - rr) & m)
 
 
 def compensatory_tof_ticks(tb: int, rb: int, tp: int, rp: int, tr: int, rr: int) -> int | None:
@@ -94,7 +91,8 @@ def compensatory_tof_ticks(tb: int, rb: int, tp: int, rp: int, tr: int, rr: int)
 
     ``tb, rp, tr`` are in Y's clock, ``rb, tp, rr`` in A's clock.
     """
-    return tof_from_durations(delta(rp, tb), delta(tp, rb), delta(rr, tp), delta(tr, rp))
+    m = TS_MASK
+    return tof_from_durations((rp - tb) & m, (tp - rb) & m, (rr - tp) & m, (tr - rp) & m)
 
 
 def _narrow_int16(value: int) -> int:

@@ -1,9 +1,15 @@
-"""Events the ranging cores return: immutable values, drained by the caller."""
+"""Events the ranging cores return: immutable values, drained by the caller.
+
+The two made on every ranging (:class:`DistanceMeasured`, :class:`Timestamps`) are
+named tuples, which CPython builds several times faster than frozen dataclasses;
+the rare ones are frozen dataclasses. Both are immutable and typed.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import NamedTuple
 
 
 class RangingKind(StrEnum):
@@ -15,8 +21,7 @@ class RangingKind(StrEnum):
     COMPENSATORY = "compensatory"
 
 
-@dataclass(frozen=True, slots=True)
-class Timestamps:
+class Timestamps(NamedTuple):
     """The six timestamps of one DS-TWR computation, in the roles of spec §1.
 
     For a regular ranging they are (Tp, Rp, Tr, Rr, Tf, Rf); for a compensatory
@@ -32,8 +37,7 @@ class Timestamps:
     third_rx: int
 
 
-@dataclass(frozen=True, slots=True)
-class DistanceMeasured:
+class DistanceMeasured(NamedTuple):
     """A distance to a neighbour, computed on reception of one of its messages."""
 
     #: Core time at which it was computed (the ``now`` of the reception), s.

@@ -8,11 +8,16 @@ Sequence numbers are unbounded integers here. On the wire a body unit carries
 only the low 16 bits of the reported sequence number (it always names one of the
 receiver's own recent messages, so the receiver restores the full value with
 :func:`unwrap_seq`).
+
+All of these are named tuples rather than dataclasses: they are just as
+immutable and typed, and several times cheaper to create, which matters on the
+receive path (thousands of messages, stamps and units per second).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from abc import abstractmethod
+from collections.abc import Sequence
 from typing import NamedTuple
 
 #: Addresses 0 and 255 are reserved (null and broadcast).
@@ -21,12 +26,7 @@ MAX_ADDRESS = 254
 
 
 class Stamp(NamedTuple):
-    """A 40-bit timestamp together with the sequence number of the message it belongs to.
-
-    Stamps and body units are named tuples rather than dataclasses because
-    thousands of them are made per second on the receive path; they are just as
-    immutable and several times cheaper to create.
-    """
+    """A 40-bit timestamp together with the sequence number of the message it belongs to."""
 
     ts: int
     seq: int
@@ -43,8 +43,31 @@ class BodyUnit(NamedTuple):
     rx_ts: int
 
 
-@dataclass(frozen=True, slots=True)
-class SenderState:
+class UnitIndex(Sequence[BodyUnit]):
+    """A sequence of body units that can find the unit of one address without a scan.
+
+    Codecs return one (units decoded lazily); equal to any sequence of the same units.
+    """
+
+    __slots__ = ()
+
+    @abstractmethod
+    def find(self, addr: int) -> BodyUnit | None:
+        """The first unit addressed to ``addr``, if any."""
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, Sequence):
+            return tuple(self) == tuple(other)
+        return NotImplemented
+
+    def __hash__(self) -> int:
+        return hash(tuple(self))
+
+    def __repr__(self) -> str:
+        return repr(tuple(self))
+
+
+class SenderState(NamedTuple):
     """Odometry of the sender, for relative localization (seed 001 Fig. 4)."""
 
     #: Horizontal velocity in the sender's own horizontal frame, m/s.
@@ -56,16 +79,14 @@ class SenderState:
     height: float
 
 
-@dataclass(frozen=True, slots=True)
-class Extension:
+class Extension(NamedTuple):
     """An optional block this codec version does not interpret, kept as raw bytes."""
 
     kind: int
     data: bytes
 
 
-@dataclass(frozen=True, slots=True)
-class RangingMessage:
+class RangingMessage(NamedTuple):
     """One broadcast ranging message (SRv2's only message type)."""
 
     #: Sender address, 1..254.
@@ -74,8 +95,9 @@ class RangingMessage:
     seq: int
     #: TX timestamps of the sender's previous messages, newest first (the k carried stamps).
     tx_stamps: tuple[Stamp, ...] = ()
-    #: The sender's latest reception from each neighbour it reports.
-    units: tuple[BodyUnit, ...] = ()
+    #: The sender's latest reception from each neighbour it reports (a tuple, or a
+    #: codec's lazily decoded :class:`UnitIndex`).
+    units: tuple[BodyUnit, ...] | UnitIndex = ()
     #: Sender odometry, when the sender shares it.
     state: SenderState | None = None
     #: Sender velocity in cm/s as carried by the reference firmware's header (0 when unused).
@@ -84,20 +106,16 @@ class RangingMessage:
     tdma: bytes | None = None
     #: Optional blocks of unknown kind, preserved for forwarding.
     extensions: tuple[Extension, ...] = ()
-    _by_addr: dict[int, BodyUnit] | None = field(
-        default=None, init=False, repr=False, compare=False, hash=False
-    )
 
     def report_for(self, addr: int) -> BodyUnit | None:
         """The body unit addressed to ``addr`` (the first one, as the firmware scans), if any."""
-        by_addr = self._by_addr
-        if by_addr is None:
-            # Built on first use and shared by every receiver of this message.
-            by_addr = {}
-            for unit in reversed(self.units):
-                by_addr[unit.addr] = unit
-            object.__setattr__(self, "_by_addr", by_addr)
-        return by_addr.get(addr)
+        units = self.units
+        if isinstance(units, UnitIndex):
+            return units.find(addr)
+        for unit in units:
+            if unit.addr == addr:
+                return unit
+        return None
 
 
 def unwrap_seq(carried: int, reference: int, bits: int = 16) -> int:

@@ -242,6 +242,10 @@ class SwarmRanging:
         """Sequence number of our last built message (0 before the first)."""
         return self._seq
 
+    @property
+    def neighbor_count(self) -> int:
+        return len(self._tables)
+
     def neighbors(self) -> list[NeighborInfo]:
         return [
             NeighborInfo(a, t.last_rx_time, t.received, t.ranged, t.period, t.distance_m)

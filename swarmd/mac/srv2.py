@@ -68,15 +68,15 @@ class State(IntEnum):
     S4 = 4
 
 
-class Input(Enum):
+class Input(IntEnum):
     """The three events a table reacts to."""
 
     #: We transmitted, with this neighbour in the message's body units.
-    TX = "tx"
+    TX = 0
     #: A message of the neighbour carried a new valid report of one of our messages.
-    RX = "rx"
+    RX = 1
     #: A message of the neighbour carried no new valid report.
-    RX_NO = "rx_no"
+    RX_NO = 2
 
 
 class Mode(Enum):
@@ -138,7 +138,7 @@ class RangingTable:
     def __init__(self, peer: int, opts: TableOptions, *, period: float = 0.2) -> None:
         self.peer = peer
         self.opts = opts
-        self._transitions = TRANSITIONS[opts.mode]
+        self._transitions = _COMPILED[opts.mode]
         self.state = State.S1
         self.tp: Stamp | None = None
         self.rp: Stamp | None = None
@@ -178,10 +178,13 @@ class RangingTable:
         """Our TX time is known; SRv2 keeps it in the node's Tf buffer, not per table."""
 
     def on_tx(self, now: float) -> None:
-        """Our message carrying this neighbour's body unit is being sent (spec §4 TX step 2)."""
+        """Our message carrying this neighbour's body unit is being sent (spec §4 TX step 2).
+
+        TX cells carry no action (checked when the table is compiled), only a state change.
+        """
         self.tn = now + self.period
         self.last_send_time = now
-        self._fire(Input.TX, now)
+        self.state = self._transitions[self.state][TX][1]
 
     def on_message(
         self,
@@ -198,9 +201,9 @@ class RangingTable:
         ``unwrap`` restores the full value of a seq carried modulo 2^16.
         """
         # P2: bookkeeping.
-        re = Stamp(rx_ts, msg.seq)
-        self.re = re
-        self.latest_unit = BodyUnit(self.peer, msg.seq, rx_ts)
+        seq = msg.seq
+        self.re = _new(Stamp, (rx_ts, seq))
+        self.latest_unit = _new(BodyUnit, (self.peer, seq, rx_ts))
         self.last_rx_time = now
         # P3: complete the pending candidate with the carried TX stamps.
         cur = self.cur
@@ -222,19 +225,12 @@ class RangingTable:
             if tp is None or rf_seq != tp.seq:
                 tf = lookup_tx(rf_seq)
                 if tf is not None:
-                    self.rf = Stamp(unit.rx_ts, rf_seq)
+                    self.rf = _new(Stamp, (unit.rx_ts, rf_seq))
                     self.tf = tf
                     event = Input.RX
         # P6: dispatch.
-        return self._fire(event, now)
-
-    # -- the transition table --------------------------------------------------------------
-
-    def _fire(self, event: Input, now: float) -> DistanceMeasured | None:
-        handler, next_state = self._transitions[self.state][event]
-        result = handler(self, now)
-        self.state = next_state
-        return result
+        handler, self.state = self._transitions[self.state][event]
+        return handler(self, now)
 
     # -- handlers (one per distinct cell action) ---------------------------------------------
 
@@ -395,6 +391,22 @@ TRANSITIONS: dict[Mode, dict[State, dict[Input, tuple[Handler, State]]]] = {
         S4: {TX: (_I, S4), RX: (_RR, S1), RX_NO: (_P, S4)},
     },
 }
+
+
+def _compile(table: dict[State, dict[Input, tuple[Handler, State]]]) -> _Compiled:
+    """The table as tuples indexed by state and input: enum-keyed dicts hash in Python code."""
+    rows: list[tuple[tuple[Handler, State], ...]] = [()]  # index 0: no state
+    for state in State:
+        row = table[state]
+        if row[TX][0] is not _I:
+            raise ValueError(f"{state.name}/TX must have no action")
+        rows.append(tuple(row[i] for i in Input))
+    return tuple(rows)
+
+
+_Compiled = tuple[tuple[tuple[Handler, State], ...], ...]
+_COMPILED: dict[Mode, _Compiled] = {mode: _compile(t) for mode, t in TRANSITIONS.items()}
+_new = tuple.__new__  # builds a named tuple without its Python-level __new__
 
 
 def transition_table_markdown(mode: Mode) -> str:

@@ -20,17 +20,18 @@ else) with a stable ``reason`` token, so the receive loop can count and drop bad
 frames without ever crashing. Encoding is deterministic, and a local misuse (a
 field the format cannot carry) raises a plain :class:`ValueError`.
 
-The hot path (decode) avoids the per-field cost of the frozen dataclasses of
-:mod:`swarmd.mac.message`: see :func:`_fast_constructor`.
+On the hot path (decode) body units stay packed until a receiver asks for its
+own (:class:`PackedUnits`).
 """
 
 from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Callable, Iterable
-from functools import lru_cache
-from typing import Any, Final, TypeVar, cast
+from collections.abc import Iterator
+from functools import cache
+from operator import lt
+from typing import Final, cast, overload
 
 from swarmd.mac.message import (
     MAX_ADDRESS,
@@ -40,6 +41,7 @@ from swarmd.mac.message import (
     RangingMessage,
     SenderState,
     Stamp,
+    UnitIndex,
 )
 
 __all__ = [
@@ -150,146 +152,56 @@ class DecodeError(ValueError):
         self.reason = reason
 
 
-# --- fast object construction -------------------------------------------------------------
-#
-# Stamps and body units are named tuples: tuple.__new__ builds one without the Python-level
-# __new__ wrapper. SenderState and RangingMessage are frozen slotted dataclasses, whose
-# generated __init__ stores every field through object.__setattr__ (about 1 µs for a
-# message). Each shadow class below has the same slots; its plain __init__ stores the fields
-# and then turns the instance into the real class (a layout-compatible __class__ assignment,
-# a documented CPython feature). The result is an ordinary instance, equal to one built the
-# normal way. Should message.py ever change a layout, _fast_constructor notices at import
-# time and the real constructor is used instead: this can cost speed, never correctness.
-
-_T = TypeVar("_T")
-
-#: tuple.__new__, typed loosely: builds a named tuple from an exact-length iterable.
-_tuple_new: Callable[[type[Any], Iterable[Any]], Any] = tuple.__new__
+# Stamps are named tuples: ``tuple.__new__`` builds one without the Python-level
+# ``__new__`` of the named tuple, a third of the cost, on the receive path.
+_new_tuple: Final = tuple.__new__
 
 
-class _StateShadow:
-    __slots__ = ("vx", "vy", "yaw_rate", "height")
+class PackedUnits(UnitIndex):
+    """Body units left in their validated 8-byte wire form, decoded one at a time on demand.
 
-    def __init__(self, vx: float, vy: float, yaw_rate: float, height: float) -> None:
-        self.vx = vx
-        self.vy = vy
-        self.yaw_rate = yaw_rate
-        self.height = height
-        self.__class__ = SenderState  # type: ignore[assignment]
-
-
-class _MessageShadow:
-    """Builds a RangingMessage from already validated parts, with its address index."""
-
-    __slots__ = (
-        "src",
-        "seq",
-        "tx_stamps",
-        "units",
-        "state",
-        "velocity_cms",
-        "tdma",
-        "extensions",
-        "_by_addr",
-    )
-
-    def __init__(
-        self,
-        src: int,
-        seq: int,
-        tx_stamps: tuple[Stamp, ...],
-        units: tuple[BodyUnit, ...],
-        state: SenderState | None,
-        velocity_cms: int,
-        tdma: bytes | None,
-        extensions: tuple[Extension, ...],
-        by_addr: dict[int, BodyUnit] | None,
-    ) -> None:
-        self.src = src
-        self.seq = seq
-        self.tx_stamps = tx_stamps
-        self.units = units
-        self.state = state
-        self.velocity_cms = velocity_cms
-        self.tdma = tdma
-        self.extensions = extensions
-        self._by_addr = by_addr
-        self.__class__ = RangingMessage  # type: ignore[assignment]
-
-
-def _fast_constructor(
-    shadow: type[object], cls: type[_T], sample: tuple[Any, ...], check: tuple[Any, ...]
-) -> Callable[..., _T] | None:
-    """``shadow`` if ``shadow(*sample)`` is indistinguishable from ``cls(*check)``, else None."""
-    if getattr(cls, "__slots__", None) != getattr(shadow, "__slots__", ()):
-        return None
-    try:
-        obj = shadow(*sample)
-    except TypeError:  # layouts differ after all
-        return None
-    reference = cls(*check)
-    if type(obj) is not cls or obj != reference or repr(obj) != repr(reference):
-        return None
-    return cast("Callable[..., _T]", shadow)
-
-
-_new_state: Callable[[float, float, float, float], SenderState] = (
-    _fast_constructor(_StateShadow, SenderState, (1.0, 2.0, 3.0, 4.0), (1.0, 2.0, 3.0, 4.0))
-    or SenderState
-)
-
-
-def _check_message_shadow() -> bool:
-    """True if _MessageShadow builds messages indistinguishable from RangingMessage(...)."""
-    units = (BodyUnit(3, 4, 5), BodyUnit(6, 7, 8), BodyUnit(3, 9, 9))
-    parts = (1, 2, (Stamp(9, 1),), units, None, 10, b"t", (Extension(0x80, b"x"),))
-    built = _fast_constructor(_MessageShadow, RangingMessage, (*parts, None), parts)
-    if built is None:
-        return False
-    lazy = built(*parts, None)
-    eager = built(*parts, _first_by_addr(units))
-    reference = RangingMessage(*parts)
-    return all(
-        msg.report_for(a) == reference.report_for(a) for msg in (lazy, eager) for a in (3, 6, 7)
-    )
-
-
-def _first_by_addr(units: tuple[BodyUnit, ...]) -> dict[int, BodyUnit]:
-    """Address -> first unit for that address (the firmware's scan order)."""
-    return dict(zip([u[0] for u in reversed(units)], reversed(units), strict=True))
-
-
-_FAST_MESSAGE: Final = _check_message_shadow()
-
-
-def _new_message(
-    src: int,
-    seq: int,
-    tx_stamps: tuple[Stamp, ...],
-    units: tuple[BodyUnit, ...],
-    state: SenderState | None,
-    velocity_cms: int,
-    tdma: bytes | None,
-    extensions: tuple[Extension, ...],
-    by_addr: dict[int, BodyUnit] | None,
-) -> RangingMessage:
-    """A RangingMessage from validated parts.
-
-    ``by_addr``, when given, must map each address to its first unit: every receiver
-    looks its own unit up, so building the index here in C (dict(zip(...))) is cheaper
-    than message.py's lazy Python loop.
+    A receiver needs only the unit addressed to it, so decoding all 24 units of a
+    dense swarm's message would be wasted work on every reception.
     """
-    if _FAST_MESSAGE:
-        return cast(
-            RangingMessage,
-            _MessageShadow(
-                src, seq, tx_stamps, units, state, velocity_cms, tdma, extensions, by_addr
-            ),
-        )
-    return RangingMessage(src, seq, tx_stamps, units, state, velocity_cms, tdma, extensions)
+
+    __slots__ = ("_addrs", "_data")
+
+    def __init__(self, data: bytes) -> None:
+        self._data = data
+        self._addrs = data[::UNIT_SIZE]
+
+    def __len__(self) -> int:
+        return len(self._addrs)
+
+    def _unit(self, i: int) -> BodyUnit:
+        addr, useq, lo, hi = _UNIT.unpack_from(self._data, i * UNIT_SIZE)
+        return cast(BodyUnit, _new_tuple(BodyUnit, (addr, useq, lo | hi << 32)))
+
+    @overload
+    def __getitem__(self, index: int) -> BodyUnit: ...
+    @overload
+    def __getitem__(self, index: slice) -> tuple[BodyUnit, ...]: ...
+    def __getitem__(self, index: int | slice) -> BodyUnit | tuple[BodyUnit, ...]:
+        if isinstance(index, slice):
+            return tuple(self._unit(i) for i in range(len(self))[index])
+        n = len(self)
+        if index < 0:
+            index += n
+        if not 0 <= index < n:
+            raise IndexError("body unit index out of range")
+        return self._unit(index)
+
+    def __iter__(self) -> Iterator[BodyUnit]:
+        new = _new_tuple
+        for addr, useq, lo, hi in _UNIT.iter_unpack(self._data):
+            yield cast(BodyUnit, new(BodyUnit, (addr, useq, lo | hi << 32)))
+
+    def find(self, addr: int) -> BodyUnit | None:
+        i = self._addrs.find(addr)
+        return None if i < 0 else self._unit(i)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _repeated(fmt: str, n: int) -> struct.Struct:
     """A precompiled little-endian struct of ``n`` consecutive ``fmt`` records."""
     return struct.Struct("<" + fmt * n)
@@ -379,14 +291,28 @@ def _check_ts(ts: int, what: str) -> None:
         raise ValueError(f"{what} {ts} is not a 40-bit timestamp")
 
 
+def _bad_unit(unit: BodyUnit, seen: set[int]) -> ValueError:
+    """The error for the first problem of ``unit`` (shared by both codecs)."""
+    if not MIN_ADDRESS <= unit.addr <= MAX_ADDRESS:
+        return ValueError(f"unit address {unit.addr} is not in {MIN_ADDRESS}..{MAX_ADDRESS}")
+    if unit.seq < 0:
+        return ValueError(f"unit seq {unit.seq} is negative")
+    if not 0 <= unit.rx_ts <= _TS_MASK:
+        return ValueError(f"RX timestamp {unit.rx_ts} is not a 40-bit timestamp")
+    if unit.addr in seen:
+        return ValueError(f"two body units for address {unit.addr}")
+    return ValueError(f"cannot encode {unit!r}")
+
+
 def encode(msg: RangingMessage) -> bytes:
     """The native v1 encoding of ``msg`` (deterministic).
 
     Raises ValueError if ``msg`` cannot be carried: src outside 1..254, seq outside
     1..2^32-1, more than 15 stamps, a stamp not within the 255 messages before
     ``msg.seq`` or not newest first, a duplicate or out-of-range unit address, a
-    timestamp beyond 40 bits, a NaN state, an oversized block or frame.
-    ``velocity_cms`` is not carried (it belongs to the firmware layout).
+    timestamp beyond 40 bits, a NaN state, an oversized block or frame. Unit seqs
+    are carried modulo 2^16. ``velocity_cms`` is not carried (it belongs to the
+    firmware layout).
     """
     src, seq = msg.src, msg.seq
     if not MIN_ADDRESS <= src <= MAX_ADDRESS:
@@ -403,9 +329,7 @@ def encode(msg: RangingMessage) -> bytes:
     for stamp in stamps:
         back = seq - stamp.seq
         if not 1 <= back <= MAX_SEQ_BACK:
-            raise ValueError(
-                f"stamp seq {stamp.seq} is not within {seq - MAX_SEQ_BACK}..{seq - 1}"
-            )
+            raise ValueError(f"stamp seq {stamp.seq} is not within {seq - MAX_SEQ_BACK}..{seq - 1}")
         if back <= prev_back:
             raise ValueError("TX stamps must be newest first with distinct seqs")
         prev_back = back
@@ -417,26 +341,20 @@ def encode(msg: RangingMessage) -> bytes:
     n_units = len(units)
     if n_units > MAX_UNITS:
         raise ValueError(f"{n_units} body units, at most {MAX_UNITS} can be carried")
-    unit_fields: list[int] = []
+    # One u64 per unit: addr (byte 0) | seq mod 2^16 (bytes 1-2) | rx_ts (bytes 3-7).
+    unit_words: list[int] = []
+    append = unit_words.append
     seen: set[int] = set()
     for unit in units:
-        addr = unit.addr
-        if not MIN_ADDRESS <= addr <= MAX_ADDRESS:
-            raise ValueError(f"unit address {addr} is not in {MIN_ADDRESS}..{MAX_ADDRESS}")
-        if addr in seen:
-            raise ValueError(f"two body units for address {addr}")
+        addr, useq, ts = unit.addr, unit.seq, unit.rx_ts
+        if not (1 <= addr <= 254 and useq >= 0 and 0 <= ts <= _TS_MASK) or addr in seen:
+            raise _bad_unit(unit, seen)
         seen.add(addr)
-        if unit.seq < 0:
-            raise ValueError(f"unit seq {unit.seq} is negative")
-        ts = unit.rx_ts
-        _check_ts(ts, "RX timestamp")
-        unit_fields += (addr, unit.seq & _SEQ16_MASK, ts & 0xFFFF_FFFF, ts >> 32)
+        append(addr | (useq & 0xFFFF) << 8 | ts << 24)
 
     blocks: list[bytes] = []
     if msg.state is not None:
-        blocks.append(
-            _STATE_TLV.pack(BLOCK_STATE, 8, *_state_fields(msg.state, _STATE_SCALE))
-        )
+        blocks.append(_STATE_TLV.pack(BLOCK_STATE, 8, *_state_fields(msg.state, _STATE_SCALE)))
     if msg.tdma is not None:
         tdma = bytes(msg.tdma)
         if len(tdma) > 255:
@@ -460,7 +378,7 @@ def encode(msg: RangingMessage) -> bytes:
         (
             _HEADER.pack(VERSION, 0, src, seq, n_tx | n_blocks << 4, n_units),
             _repeated("IBB", n_tx).pack(*stamp_fields),
-            _repeated("BHIB", n_units).pack(*unit_fields),
+            _repeated("Q", n_units).pack(*unit_words),
             *blocks,
         )
     )
@@ -469,7 +387,7 @@ def encode(msg: RangingMessage) -> bytes:
 # --- decode -------------------------------------------------------------------------------
 
 
-def _as_bytes(data: bytes) -> bytes:
+def _as_bytes(data: bytes | bytearray | memoryview) -> bytes:
     """``data`` as bytes (bytearray and memoryview are copied once, anything else is a bug)."""
     if type(data) is bytes:
         return data
@@ -480,10 +398,10 @@ def _as_bytes(data: bytes) -> bytes:
 
 def _decode_state(data: bytes, start: int, scale: float) -> SenderState:
     vx, vy, yaw, height = _STATE.unpack_from(data, start)
-    return _new_state(vx / scale, vy / scale, yaw / scale, height / scale)
+    return SenderState(vx / scale, vy / scale, yaw / scale, height / scale)
 
 
-def decode(data: bytes) -> RangingMessage:
+def decode(data: bytes | bytearray | memoryview) -> RangingMessage:
     """Parse one native v1 message; raises :class:`DecodeError` (only) on any malformed input."""
     data = _as_bytes(data)
     size = len(data)
@@ -516,30 +434,23 @@ def decode(data: bytes) -> RangingMessage:
         backs = data[HEADER_SIZE + 5 : units_at : STAMP_SIZE]
         if not backs[0] or backs[-1] >= seq:
             raise DecodeError("bad-stamp-seq", f"seq_back {backs[0]}..{backs[-1]} for seq {seq}")
-        if n_tx > 1 and bytes(sorted(set(backs))) != backs:
+        if n_tx > 1 and not all(map(lt, backs, backs[1:])):
             raise DecodeError("bad-stamp-order", "TX stamps are not newest first")
         stamps = tuple(
             [
-                _tuple_new(Stamp, (lo | hi << 32, seq - back))
+                _new_tuple(Stamp, (lo | hi << 32, seq - back))
                 for lo, hi, back in _STAMP.iter_unpack(data[HEADER_SIZE:units_at])
             ]
         )
 
-    units: tuple[BodyUnit, ...] = ()
-    by_addr: dict[int, BodyUnit] | None = None
+    units: tuple[BodyUnit, ...] | PackedUnits = ()
     if n_units:
         addrs = data[units_at:blocks_at:UNIT_SIZE]
         if 0 in addrs or 0xFF in addrs:
             raise DecodeError("bad-address", "unit address 0 or 255")
         if len(set(addrs)) != n_units:
             raise DecodeError("duplicate-unit", "two body units for one address")
-        units = tuple(
-            [
-                _tuple_new(BodyUnit, (addr, useq, lo | hi << 32))
-                for addr, useq, lo, hi in _UNIT.iter_unpack(data[units_at:blocks_at])
-            ]
-        )
-        by_addr = dict(zip(addrs, units, strict=True))
+        units = PackedUnits(data[units_at:blocks_at])
 
     state: SenderState | None = None
     tdma: bytes | None = None
@@ -578,4 +489,4 @@ def decode(data: bytes) -> RangingMessage:
     if end != size:
         raise DecodeError("trailing-bytes", f"{size - end} bytes after the last block")
 
-    return _new_message(src, seq, stamps, units, state, 0, tdma, extensions, by_addr)
+    return RangingMessage(src, seq, stamps, units, state, 0, tdma, extensions)

@@ -1,0 +1,354 @@
+"""The discrete-event simulator: the real ranging cores over the modelled DW3000 medium.
+
+Only two kinds of events go through the event queue: a node starts a
+transmission, and a transmission ends. Reception processing needs no events of
+its own: a received frame waits in the node's bounded receive queue and its
+processing time is known when it is enqueued (the ranging task is a FIFO
+server), so the node's core is fed its pending receptions lazily, in order,
+just before the node's next transmission and at the end of the run. That is
+exactly the order of calls the core would see on hardware, including the case
+where a node transmits before it has processed a frame it already received
+(spec D3).
+
+Each node has its own DW3000 clock (40-bit, offset, drift): timestamps, wraps
+and drift reach the cores exactly as on hardware.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import random
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from swarmd.mac import wire
+from swarmd.mac.dstwr import SPEED_OF_LIGHT
+from swarmd.mac.events import DistanceMeasured, RangingKind
+from swarmd.mac.message import RangingMessage
+from swarmd.mac.ranging import ProtocolName, SwarmRanging
+from swarmd.mac.schedule import PeriodKind, PeriodModel
+from swarmd.sim.clock import NodeClock
+from swarmd.sim.medium import Medium, ReceiveQueue, Transmission
+from swarmd.sim.mobility import Mobility
+from swarmd.sim.scenario import Scenario
+from swarmd.trace import TraceRecord
+
+
+class RunningError:
+    """Streaming statistics of the ranging error (truth - measured), constant memory."""
+
+    __slots__ = ("m2", "max_abs", "mean", "n", "sum_abs", "sum_sq")
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.mean = 0.0
+        self.m2 = 0.0
+        self.sum_abs = 0.0
+        self.sum_sq = 0.0
+        self.max_abs = 0.0
+
+    def add(self, e: float) -> None:
+        self.n += 1
+        d = e - self.mean
+        self.mean += d / self.n
+        self.m2 += d * (e - self.mean)
+        a = abs(e)
+        self.sum_abs += a
+        self.sum_sq += e * e
+        if a > self.max_abs:
+            self.max_abs = a
+
+    def merge(self, other: RunningError) -> None:
+        if other.n == 0:
+            return
+        n = self.n + other.n
+        d = other.mean - self.mean
+        self.m2 += other.m2 + d * d * self.n * other.n / n
+        self.mean += d * other.n / n
+        self.n = n
+        self.sum_abs += other.sum_abs
+        self.sum_sq += other.sum_sq
+        self.max_abs = max(self.max_abs, other.max_abs)
+
+    def to_json(self) -> dict[str, float | int] | None:
+        if self.n == 0:
+            return None
+        return {
+            "n": self.n,
+            "mean": self.mean,
+            "std": math.sqrt(self.m2 / self.n),
+            "mae": self.sum_abs / self.n,
+            "rmse": math.sqrt(self.sum_sq / self.n),
+            "max_abs": self.max_abs,
+        }
+
+
+@dataclass(slots=True)
+class PairCounts:
+    """``node`` hearing ``peer``: the peer's frames sent in range, received, ranged."""
+
+    sent: int = 0
+    received: int = 0
+    regular: int = 0
+    compensatory: int = 0
+    error: RunningError = field(default_factory=RunningError)
+    error_by_kind: dict[str, RunningError] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "frames_sent": self.sent,
+            "frames_received": self.received,
+            "distances": {"regular": self.regular, "compensatory": self.compensatory},
+        }
+        err = self.error.to_json()
+        if err is not None:
+            out["error_m"] = err
+        return out
+
+
+@dataclass(slots=True)
+class SimNode:
+    addr: int
+    core: SwarmRanging
+    clock: NodeClock
+    rxq: ReceiveQueue
+    period: PeriodModel
+    rng: random.Random
+    #: Received frames waiting for the ranging task: (processing time, message, rx stamp).
+    pending: deque[tuple[float, RangingMessage, int]] = field(default_factory=deque)
+    sent: int = 0
+
+
+@dataclass(slots=True)
+class _OnAir:
+    tx: Transmission
+    node: SimNode
+    msg: RangingMessage
+
+
+#: A callback told of every distance: (node, measurement, true distance at that time).
+DistanceSink = Callable[[int, DistanceMeasured, float], None]
+
+
+class Simulation:
+    """One run of a scenario. Deterministic: same scenario and seed, same result."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        seed: int | None = None,
+        protocol: ProtocolName | None = None,
+        duration_s: float | None = None,
+        record_trace: bool = False,
+        on_distance: DistanceSink | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.seed = scenario.seed if seed is None else seed
+        self.duration = scenario.duration_s if duration_s is None else duration_s
+        self.config = scenario.ranging.to_config(protocol)
+        master = random.Random(self.seed)
+        streams = {name: random.Random(master.getrandbits(64)) for name in
+                   ("mobility", "clocks", "medium", "schedule")}  # fmt: skip
+        self.mobility: Mobility = scenario.mobility.build(scenario.nodes, streams["mobility"])
+        medium_cfg = scenario.medium
+        self.medium = Medium(
+            medium_cfg.phy_config(),
+            medium_cfg.channel_config(),
+            medium_cfg.error_config(),
+            streams["medium"],
+        )
+        self.mac_overhead = medium_cfg.phy.mac_overhead_bytes
+        rx_cfg = medium_cfg.rx_config()
+        drift = scenario.clocks.max_drift_ppm
+        self.nodes: dict[int, SimNode] = {}
+        for addr in self.mobility.addresses:
+            self.nodes[addr] = SimNode(
+                addr=addr,
+                core=SwarmRanging(addr, self.config),
+                clock=NodeClock.random(streams["clocks"], max_drift_ppm=drift),
+                rxq=ReceiveQueue(rx_cfg),
+                period=scenario.schedule.model_for(addr),
+                rng=random.Random(streams["schedule"].getrandbits(64)),
+            )
+        self.pairs: dict[tuple[int, int], PairCounts] = {}
+        self.losses: dict[str, int] = {}
+        self.trace: list[TraceRecord] | None = [] if record_trace else None
+        self.on_distance = on_distance
+        self._queue: list[tuple[float, int, int, object]] = []
+        self._order = 0
+
+    # -- event queue --------------------------------------------------------------------------
+
+    def _push(self, t: float, kind: int, item: object) -> None:
+        self._order += 1
+        heapq.heappush(self._queue, (t, self._order, kind, item))
+
+    def _positions(self, t: float) -> dict[int, tuple[float, float, float]]:
+        pos = self.mobility.position
+        return {a: pos(a, t) for a in self.nodes}
+
+    def _pair(self, node: int, peer: int) -> PairCounts:
+        pc = self.pairs.get((node, peer))
+        if pc is None:
+            pc = self.pairs[(node, peer)] = PairCounts()
+        return pc
+
+    # -- node actions -----------------------------------------------------------------------
+
+    def _process_pending(self, node: SimNode, until: float) -> None:
+        """Feed the core every queued reception whose processing is done by ``until``."""
+        pending = node.pending
+        core = node.core
+        while pending and pending[0][0] <= until:
+            done, msg, rx_ts = pending.popleft()
+            core.receive(msg, rx_ts, done)
+            self._pair(node.addr, msg.src).received += 1
+            for event in core.events():
+                if isinstance(event, DistanceMeasured):
+                    self._record_distance(node.addr, event)
+
+    def _record_distance(self, addr: int, event: DistanceMeasured) -> None:
+        truth = _dist(self.mobility.position(addr, event.t), self.mobility.position(event.peer, event.t))
+        pc = self._pair(addr, event.peer)
+        if event.kind is RangingKind.REGULAR:
+            pc.regular += 1
+        else:
+            pc.compensatory += 1
+        err = truth - event.distance_m
+        pc.error.add(err)
+        by_kind = pc.error_by_kind.get(event.kind.value)
+        if by_kind is None:
+            by_kind = pc.error_by_kind[event.kind.value] = RunningError()
+        by_kind.add(err)
+        if self.on_distance is not None:
+            self.on_distance(addr, event, truth)
+
+    def _start_tx(self, node: SimNode, t: float) -> None:
+        self._process_pending(node, t)
+        core = node.core
+        core.handle_timer(t)
+        core.events()
+        msg = core.build_message(t)
+        frame = wire.encode(msg)
+        tx = self.medium.begin(node.addr, t, len(frame) + self.mac_overhead, self._positions(t))
+        node.sent += 1
+        self._push(tx.end, 1, _OnAir(tx, node, msg))
+        protocol_period = (
+            core.period(node.period.period_s) if node.period.kind is PeriodKind.ADAPTIVE else None
+        )
+        nxt = t + node.period.next_interval(node.rng, protocol_period)
+        if nxt < self.duration:
+            self._push(nxt, 0, node)
+
+    def _end_tx(self, on_air: _OnAir) -> None:
+        tx, sender, msg = on_air.tx, on_air.node, on_air.msg
+        tx_ts = sender.clock.ticks_at(tx.start)
+        sender.core.tx_done(msg.seq, tx_ts, tx.end)
+        rx: dict[int, int] = {}
+        rx_t: dict[int, float] = {}
+        for rec in self.medium.complete(tx):
+            receiver = self.nodes[rec.receiver]
+            self._pair(rec.receiver, sender.addr).sent += 1
+            if not rec.ok:
+                reason = rec.reason or "lost"
+                self.losses[reason] = self.losses.get(reason, 0) + 1
+                continue
+            done = receiver.rxq.offer(tx.end, receiver.core.neighbor_count)
+            if done is None:
+                self.losses["queue-overflow"] = self.losses.get("queue-overflow", 0) + 1
+                continue
+            rx_ts = receiver.clock.ticks_at(tx.start + rec.apparent_distance_m / SPEED_OF_LIGHT)
+            receiver.pending.append((done, msg, rx_ts))
+            rx[rec.receiver] = rx_ts
+            rx_t[rec.receiver] = done
+        if self.trace is not None:
+            self.trace.append(
+                TraceRecord(
+                    t=tx.start, src=sender.addr, seq=msg.seq, tx_ts=tx_ts, rx=rx,
+                    truth={a: d for a, d in tx.distances.items() if a != sender.addr},
+                    rx_t=rx_t,
+                )
+            )  # fmt: skip
+
+    # -- running ------------------------------------------------------------------------------
+
+    def run(self, progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+        """Run to the end; ``progress`` is called with the simulated time now and then."""
+        started = time.perf_counter()
+        for node in self.nodes.values():
+            self._push(node.period.first_offset(node.rng), 0, node)
+        queue = self._queue
+        next_report = 1.0
+        while queue:
+            t, _, kind, item = heapq.heappop(queue)
+            if kind == 0:
+                assert isinstance(item, SimNode)
+                self._start_tx(item, t)
+            else:
+                assert isinstance(item, _OnAir)
+                self._end_tx(item)
+            if progress is not None and t >= next_report:
+                progress(min(t, self.duration))
+                next_report = t + 1.0
+        for node in self.nodes.values():
+            self._process_pending(node, math.inf)
+        wall = time.perf_counter() - started
+        if progress is not None:
+            progress(self.duration)
+        return self.result(wall)
+
+    def trace_records(self) -> Iterator[TraceRecord]:
+        """The delivery trace of the run, sorted by TX time (needs ``record_trace=True``)."""
+        assert self.trace is not None, "run with record_trace=True"
+        return iter(sorted(self.trace, key=lambda r: (r.t, r.src)))
+
+    def result(self, wall_s: float) -> dict[str, Any]:
+        sent = sum(p.sent for p in self.pairs.values())
+        received = sum(p.received for p in self.pairs.values())
+        regular = sum(p.regular for p in self.pairs.values())
+        comp = sum(p.compensatory for p in self.pairs.values())
+        total_err = RunningError()
+        by_kind: dict[str, RunningError] = {}
+        for p in self.pairs.values():
+            total_err.merge(p.error)
+            for k, e in p.error_by_kind.items():
+                by_kind.setdefault(k, RunningError()).merge(e)
+        distances = regular + comp
+        return {
+            "scenario": self.scenario.name,
+            "seed": self.seed,
+            "protocol": self.config.protocol.value,
+            "k": self.config.carried_stamps,
+            "mac": self.scenario.mac,
+            "nodes": len(self.nodes),
+            "duration_s": self.duration,
+            "totals": {
+                "frames_transmitted": sum(n.sent for n in self.nodes.values()),
+                "frames_sent_to_peers": sent,
+                "frames_received": received,
+                "distances": {"regular": regular, "compensatory": comp, "total": distances},
+                "reception_rate": received / sent if sent else 0.0,
+                "ranging_rate": distances / sent if sent else 0.0,
+                "ranging_per_reception": distances / received if received else 0.0,
+                "losses": dict(sorted(self.losses.items())),
+                "error_m": total_err.to_json(),
+                "error_m_by_kind": {k: e.to_json() for k, e in sorted(by_kind.items())},
+            },
+            "pairs": {
+                f"{n}<-{p}": self.pairs[(n, p)].to_json() for n, p in sorted(self.pairs)
+            },
+            "timing": {
+                "wall_s": wall_s,
+                "sim_s_per_wall_s": self.duration / wall_s if wall_s > 0 else None,
+                "receptions_per_wall_s": received / wall_s if wall_s > 0 else None,
+            },
+        }
+
+
+def _dist(a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
+    return math.dist(a, b)
