@@ -150,6 +150,14 @@ def cmd_demo(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
+    if args.target == "sim":
+        from swarmd.bench import run_sim_bench
+
+        try:
+            sizes = [int(x) for x in args.nodes.split(",")]
+        except ValueError as exc:
+            raise InputError(f"--nodes: expected comma-separated integers, got {args.nodes!r}") from exc
+        return run_sim_bench(nodes=sizes, duration_s=args.duration, out=out)
     from swarmd.bench import run_bench
 
     return run_bench(args.target, neighbours=args.neighbours, repeat=args.repeat, out=out)
@@ -238,13 +246,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "bench",
-        help="micro-benchmarks of the hot paths",
-        description="Measure the receive path of one frame and the building of one message "
-        "for a node with many neighbours; prints medians in microseconds.",
+        help="benchmarks of the hot paths and the simulator",
+        description="'ranging': the receive path of one frame and the building of one message "
+        "for a node with many neighbours (medians in microseconds). 'sim': simulated seconds "
+        "per wall second for fully connected swarms of several sizes.",
     )
-    p.add_argument("target", choices=["ranging"], help="what to measure")
-    p.add_argument("--neighbours", type=int, default=26, help="neighbour count (default 26)")
-    p.add_argument("--repeat", type=int, default=7, help="timing rounds (default 7)")
+    p.add_argument("target", choices=["ranging", "sim"], help="what to measure")
+    p.add_argument("--neighbours", type=int, default=26, help="ranging: neighbour count (26)")
+    p.add_argument("--repeat", type=int, default=7, help="ranging: timing rounds (7)")
+    p.add_argument("--nodes", default="10,25,50,100", help="sim: swarm sizes (10,25,50,100)")
+    p.add_argument("--duration", type=float, default=200.0, help="sim: simulated seconds (200)")
     p.set_defaults(func=cmd_bench)
     return parser
 

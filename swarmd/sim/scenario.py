@@ -104,8 +104,9 @@ class ChannelSection(_Strict):
     per_d50_m: float = Field(25.0, gt=0)
     per_width_m: float = Field(2.0, gt=0)
     loss_prob: float = Field(0.0, ge=0, le=1)
-    turnaround_s: float = Field(10e-6, ge=0)
-    capture_db: float | None = None
+    turnaround_s: float = Field(16.41e-6, ge=0)
+    collision_model: Literal["overlap", "preamble"] = "preamble"
+    capture_db: float | None = 3.0
     path_loss_exponent: float = 2.0
 
 
@@ -113,7 +114,7 @@ class ErrorSection(_Strict):
     sigma_m: float = Field(0.05, ge=0)
     nlos_prob: float = Field(0.0, ge=0, le=1)
     nlos_bias_m: float = 0.3
-    nlos_spread_m: float = Field(0.1, ge=0)
+    nlos_spread_m: float = Field(0.2, ge=0)
     outlier_prob: float = Field(0.0, ge=0, le=1)
     outlier_sigma_m: float = Field(1.0, ge=0)
     antenna_delay_bias_m: float = 0.0

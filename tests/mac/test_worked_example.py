@@ -123,3 +123,16 @@ def test_a_clock_wrap_fixed_window_keeps_all() -> None:
 def test_firmware_fidelity_whole_cm() -> None:
     got = run(ProtocolName.SRV2, fidelity=Fidelity.FIRMWARE)[A]
     assert [d.distance_m for d in got] == [3.0] * 8
+
+
+def test_docs_state_machine_matches_the_code() -> None:
+    import re
+    from pathlib import Path
+
+    from swarmd.mac.srv2 import Mode, transition_table_markdown
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "state-machine.md").read_text()
+    for mode in Mode:
+        block = re.search(rf"<!-- generated: {mode.value} -->\n(.*?)\n<!-- end -->", doc, re.S)
+        assert block is not None, mode
+        assert block.group(1) == transition_table_markdown(mode)
