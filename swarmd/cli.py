@@ -122,7 +122,8 @@ def cmd_sim(args: argparse.Namespace, out: TextIO) -> int:
     totals = result["totals"]
     out.write(
         f"{scenario.name}: {result['nodes']} nodes, {sim.duration:g} s, {result['protocol']}: "
-        f"reception rate {totals['reception_rate']:.3f}, ranging rate {totals['ranging_rate']:.3f}, "
+        f"reception rate {totals['reception_rate']:.3f}, "
+        f"ranging rate {totals['ranging_rate']:.3f}, "
         f"{totals['distances']['total']} distances -> {args.out}\n"
     )
     return EXIT_OK
@@ -156,7 +157,9 @@ def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
         try:
             sizes = [int(x) for x in args.nodes.split(",")]
         except ValueError as exc:
-            raise InputError(f"--nodes: expected comma-separated integers, got {args.nodes!r}") from exc
+            raise InputError(
+                f"--nodes: expected comma-separated integers, got {args.nodes!r}"
+            ) from exc
         return run_sim_bench(nodes=sizes, duration_s=args.duration, out=out)
     from swarmd.bench import run_bench
 
@@ -225,11 +228,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("name", help="experiment name")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    p.add_argument("--runs", type=int, default=None, help="runs per point (default: per experiment)")
-    p.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
     p.add_argument(
-        "--quick", action="store_true", help="short runs, for tests and a first look"
+        "--runs", type=int, default=None, help="runs per point (default: per experiment)"
     )
+    p.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
+    p.add_argument("--quick", action="store_true", help="short runs, for tests and a first look")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_experiment)
 

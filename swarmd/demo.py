@@ -28,7 +28,9 @@ def run_offline_demo(*, nodes: int, duration_s: float, seed: int, out: TextIO) -
     for d in replay.run(records):
         if d.truth_m is not None:
             key = (d.node, d.measurement.peer)
-            by_pair.setdefault(key, []).append((d.measurement.distance_m, d.truth_m, d.measurement.kind.value))
+            by_pair.setdefault(key, []).append(
+                (d.measurement.distance_m, d.truth_m, d.measurement.kind.value)
+            )
     elapsed = time.perf_counter() - started
     summary = replay.summary()["pairs"]
     out.write(
@@ -36,7 +38,10 @@ def run_offline_demo(*, nodes: int, duration_s: float, seed: int, out: TextIO) -
         f"random 40-bit clock offsets, ±10 ppm drift, 10% frame loss, σ = 5 cm ranging noise\n"
         f"{len(records)} transmissions replayed with SRv2 (k = 5) in {elapsed:.2f} s\n\n"
     )
-    header = f"{'pair':>7} {'truth m':>8} {'mean m':>8} {'MAE cm':>7} {'frames':>7} {'heard':>6} {'regular':>8} {'comp.':>6}"
+    header = (
+        f"{'pair':>7} {'truth m':>8} {'mean m':>8} {'MAE cm':>7} "
+        f"{'frames':>7} {'heard':>6} {'regular':>8} {'comp.':>6}"
+    )
     out.write(header + "\n" + "-" * len(header) + "\n")
     all_errors: list[float] = []
     for (node, peer), rows in sorted(by_pair.items()):

@@ -152,7 +152,7 @@ class Replay:
 
     def summary(self) -> dict[str, Any]:
         """Per ordered pair "node<-peer": frames, distances by kind, error vs truth."""
-        for (node, peer), stats in self.pairs.items():
+        for (_, peer), stats in self.pairs.items():
             stats.sent = self._sent.get(peer, 0)
         pairs = {
             f"{node}<-{peer}": self.pairs[(node, peer)].to_json()

@@ -67,8 +67,7 @@ def test_matches_reference_sr_v2(fidelity: Fidelity) -> None:
         assert len(missing) == 1
         assert 1411800 <= min(missing) <= 1411900
     within = [
-        t in mine and abs(mine[t].measurement.distance_m - sr) <= 0.02
-        for t, (sr, _) in ref.items()
+        t in mine and abs(mine[t].measurement.distance_m - sr) <= 0.02 for t, (sr, _) in ref.items()
     ]
     assert sum(within) / len(ref) >= 0.95
 

@@ -33,7 +33,7 @@ class Stamp(NamedTuple):
 
 
 class BodyUnit(NamedTuple):
-    """The sender's latest reception from one neighbour: "I heard your message ``seq`` at ``rx_ts``"."""
+    """The sender's latest reception from one neighbour: "I heard your ``seq`` at ``rx_ts``"."""
 
     #: Neighbour whose message was received.
     addr: int

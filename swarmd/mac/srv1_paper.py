@@ -14,10 +14,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from swarmd.mac.dstwr import tof_ticks
 from swarmd.mac.events import DistanceMeasured, RangingKind, Timestamps
 from swarmd.mac.message import BodyUnit, RangingMessage, Stamp
 from swarmd.mac.srv2 import TableOptions, measured_distance
-from swarmd.mac.dstwr import tof_ticks
 
 
 class PaperSrv1Table:

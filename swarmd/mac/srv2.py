@@ -321,9 +321,7 @@ class RangingTable:
         tr, rr = self._tr[self.latest], self._rr[self.latest]
         if tp is None or rp is None or tr is None or rr is None or re is None:
             return None
-        if not (
-            tb.seq == rb.seq and tp.seq == rp.seq and tr.seq == rr.seq and tb.seq < tr.seq
-        ):
+        if not (tb.seq == rb.seq and tp.seq == rp.seq and tr.seq == rr.seq and tb.seq < tr.seq):
             return None
         if self.opts.compensatory_order_check and not (
             0 < delta(tp.ts, rb.ts) < delta(rr.ts, rb.ts)
@@ -364,6 +362,7 @@ def measured_distance(
     if distance is None:
         return None
     return DistanceMeasured(now, peer, seq, kind, tof, distance, stamps)
+
 
 _I, _P, _F = RangingTable._ignore, RangingTable._pend, RangingTable._first_report
 _C, _RS, _RR = RangingTable._compensate, RangingTable._regular_shift, RangingTable._regular_reset
@@ -411,7 +410,7 @@ _new = tuple.__new__  # builds a named tuple without its Python-level __new__
 
 def transition_table_markdown(mode: Mode) -> str:
     """The transition table of one mode as a Markdown table (for the docs)."""
-    names = {
+    names: dict[Handler, str] = {
         _I: "–", _P: "pend ← Re", _F: "Tp,Rp ← Tf,Rf; pend ← Re",
         _C: "C; pend ← Re", _RS: "regular; Tp,Rp ← Tf,Rf; pend ← Re",
         _RR: "regular; clear Tp,Rp,pend",

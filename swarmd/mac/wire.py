@@ -175,7 +175,7 @@ class PackedUnits(UnitIndex):
 
     def _unit(self, i: int) -> BodyUnit:
         addr, useq, lo, hi = _UNIT.unpack_from(self._data, i * UNIT_SIZE)
-        return cast(BodyUnit, _new_tuple(BodyUnit, (addr, useq, lo | hi << 32)))
+        return _new_tuple(BodyUnit, (addr, useq, lo | hi << 32))
 
     @overload
     def __getitem__(self, index: int) -> BodyUnit: ...
@@ -194,7 +194,7 @@ class PackedUnits(UnitIndex):
     def __iter__(self) -> Iterator[BodyUnit]:
         new = _new_tuple
         for addr, useq, lo, hi in _UNIT.iter_unpack(self._data):
-            yield cast(BodyUnit, new(BodyUnit, (addr, useq, lo | hi << 32)))
+            yield new(BodyUnit, (addr, useq, lo | hi << 32))
 
     def find(self, addr: int) -> BodyUnit | None:
         i = self._addrs.find(addr)

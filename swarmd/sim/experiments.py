@@ -67,16 +67,16 @@ class Run:
     collect_node: int | None = None
 
 
-def _execute(run: Run) -> tuple[tuple[Any, ...], dict[str, Any], list[tuple[float, str, float, float]]]:
+def _execute(
+    run: Run,
+) -> tuple[tuple[Any, ...], dict[str, Any], list[tuple[float, str, float, float]]]:
     collected: list[tuple[float, str, float, float]] = []
 
     def sink(node: int, event: DistanceMeasured, truth: float) -> None:
         if node == run.collect_node:
             collected.append((event.t, event.kind.value, event.distance_m, truth))
 
-    sim = Simulation(
-        run.scenario, seed=run.seed, on_distance=sink if run.collect_node else None
-    )
+    sim = Simulation(run.scenario, seed=run.seed, on_distance=sink if run.collect_node else None)
     result = sim.run()
     result.pop("timing", None)
     return run.key, result, collected
@@ -136,7 +136,9 @@ def table1_reception(runs: int, seed: int, quick: bool, progress: bool) -> Outco
     rows = []
     for period in (40, 60):
         for n in sizes:
-            rates = [res["totals"]["reception_rate"] for key, res, _ in results if key[:2] == (n, period)]
+            rates = [
+                res["totals"]["reception_rate"] for key, res, _ in results if key[:2] == (n, period)
+            ]
             rows.append(
                 {
                     "nodes": n,
@@ -157,7 +159,8 @@ def plot_table1(rows: list[Row], series: dict[str, Any], path: Path) -> None:
         ax.plot([r["nodes"] for r in pts], [100 * r["reception_rate"] for r in pts], "o-",
                 color=colour, label=f"swarmd, {period} ms")  # fmt: skip
         ax.plot([r["nodes"] for r in pts], [100 * r["paper_reception_rate"] for r in pts], "s--",
-                color=colour, alpha=0.6, mfc="none", label=f"seed 001 Table I, {period} ms")  # fmt: skip
+                color=colour, alpha=0.6, mfc="none",
+                label=f"seed 001 Table I, {period} ms")  # fmt: skip
     ax.set_xlabel("drones")
     ax.set_ylabel("packet reception rate (%)")
     ax.set_title("Reception rate vs swarm size (SRv2, DW3000 medium)")
@@ -170,7 +173,7 @@ def plot_table1(rows: list[Row], series: dict[str, Any], path: Path) -> None:
 
 
 def fig13_density(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
-    """Seed 000 Fig. 13: SRv2 vs SRv1 vs DS-TWR, 5..25 static drones, periods U[40, 80] ms, k = 4."""
+    """Seed 000 Fig. 13: SRv2 vs SRv1 vs DS-TWR, 5..25 static drones, U[40, 80] ms, k = 4."""
     duration = 5.0 if quick else 30.0
     sizes = [5, 25] if quick else [5, 10, 15, 20, 25]
     protocols = ["srv2", "srv1", "ieee"]
@@ -215,7 +218,9 @@ def plot_fig13(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     for p, colour in colours.items():
         pts = [r for r in rows if r["protocol"] == p and r["mac"] == "aloha"]
         xs = [r["nodes"] for r in pts]
-        ax.plot(xs, [r["ranging_rate"] for r in pts], "o-", color=colour, label=f"{names[p]} ranging")
+        ax.plot(
+            xs, [r["ranging_rate"] for r in pts], "o-", color=colour, label=f"{names[p]} ranging"
+        )
         ax.plot(xs, [r["reception_rate"] for r in pts], "--", color=colour, alpha=0.7,
                 label=f"{names[p]} reception")  # fmt: skip
     ax.set_xlabel("drones")
@@ -242,7 +247,9 @@ def plot_fig13(rows: list[Row], series: dict[str, Any], path: Path) -> None:
 def fig10_mismatch(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
     """Seed 000 Fig. 10: A at 100 ms, B from 100 to 20 ms; counts at A over 100 s."""
     duration = 20.0 if quick else 100.0
-    periods_b = [100, 50, 33.33, 20] if quick else [100, 80, 66.67, 57.14, 50, 40, 33.33, 28.57, 25, 20]
+    periods_b = (
+        [100, 50, 33.33, 20] if quick else [100, 80, 66.67, 57.14, 50, 40, 33.33, 28.57, 25, 20]
+    )
     jobs = [
         Run(
             (pb, p, r),
@@ -285,7 +292,9 @@ def plot_fig10(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     for p, colour in (("srv2", "tab:red"), ("srv1", "tab:blue")):
         pts = [r for r in rows if r["protocol"] == p]
         ms = [r["m"] for r in pts]
-        ax.plot(ms, [r["distances"] for r in pts], "o-", color=colour, label=f"{p.upper()} distances")
+        ax.plot(
+            ms, [r["distances"] for r in pts], "o-", color=colour, label=f"{p.upper()} distances"
+        )
         ax2.plot(ms, [r["ranging_per_reception"] for r in pts], "o-", color=colour, label=p.upper())
     pts = [r for r in rows if r["protocol"] == "srv2"]
     ax.plot([r["m"] for r in pts], [r["received"] for r in pts], "k--", label="receptions at A")
@@ -370,7 +379,8 @@ def plot_accuracy(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     ax2.bar([x - 0.2 for x in xs], [r["mean_cm"] for r in stats], 0.4,
             yerr=[r["std_cm"] for r in stats], label="swarmd")  # fmt: skip
     ax2.bar([x + 0.2 for x in xs], [r["paper_mean_cm"] for r in stats], 0.4,
-            yerr=[r["paper_std_cm"] for r in stats], alpha=0.6, label="seed 000 Table I")  # fmt: skip
+            yerr=[r["paper_std_cm"] for r in stats], alpha=0.6,
+            label="seed 000 Table I")  # fmt: skip
     ax2.set_xticks(list(xs), labels, fontsize=8)
     ax2.set_ylabel("truth - measured (cm)")
     ax2.axhline(0, color="black", lw=0.8)
@@ -389,7 +399,11 @@ def bus_boarding(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
     same geometry, clocks and schedule) when every neighbour fits in every message.
     """
     duration = 20.0 if quick else 200.0
-    variants = {"address": ("address", 7), "bus-boarding": ("bus-boarding", 7), "unlimited": ("address", 24)}
+    variants = {
+        "address": ("address", 7),
+        "bus-boarding": ("bus-boarding", 7),
+        "unlimited": ("address", 24),
+    }
     jobs = [
         Run(
             (name, r),
@@ -438,7 +452,9 @@ def bus_boarding(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
 def plot_bus(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4))
-    for offset, (name, colour) in zip((-0.2, 0.2), (("address", "tab:gray"), ("bus-boarding", "tab:green")), strict=True):
+    for offset, (name, colour) in zip(
+        (-0.2, 0.2), (("address", "tab:gray"), ("bus-boarding", "tab:green")), strict=True
+    ):
         pts = [r for r in rows if r["selection"] == name]
         ax.bar([r["node"] + offset for r in pts], [r["ranging_ratio"] for r in pts], 0.4,
                color=colour, label=f"{name} selection")  # fmt: skip

@@ -10,7 +10,6 @@ from hypothesis import strategies as st
 from swarmd.mac.dstwr import METRES_PER_TICK
 from swarmd.mac.events import RangingKind
 from swarmd.mac.ranging import ProtocolName, RangingConfig
-
 from tests.mac.harness import Swarm
 
 
@@ -87,7 +86,7 @@ def test_drift_20ppm_at_10m_within_2cm(seed: int, loss: float) -> None:
 def test_lemma1_one_compensatory_per_inconsistent_duration(
     seed: int, run_length: int, k: int
 ) -> None:
-    """Seed 000 Lemma 1: Y sends ``run_length`` >= 3 messages while A is silent -> one compensatory."""
+    """Seed 000 Lemma 1: Y sends ``run_length`` >= 3 messages, A silent: one compensatory."""
     rng = random.Random(seed)
     swarm = Swarm(
         {1: (0.0, 0.0, 0.0), 2: (rng.uniform(0.5, 9.0), 0.0, 0.0)},

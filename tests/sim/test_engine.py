@@ -87,9 +87,7 @@ def test_receptions_are_processed_after_airtime_and_service() -> None:
     """A frame reaches the core only after its airtime and the ranging task's service time."""
     sim = Simulation(parse_scenario(small()), record_trace=True)
     sim.run()
-    delays = [
-        rec.processed_at(addr) - rec.t for rec in sim.trace_records() for addr in rec.rx
-    ]
+    delays = [rec.processed_at(addr) - rec.t for rec in sim.trace_records() for addr in rec.rx]
     assert delays
     # Airtime of the smallest frame >= 0.18 ms, service >= 0.3 ms (seed 001 Table II,
     # extrapolated down to a node that has no neighbours yet).
@@ -99,7 +97,7 @@ def test_receptions_are_processed_after_airtime_and_service() -> None:
 
 
 def test_overloaded_receive_queue_drops_frames() -> None:
-    """A slow ranging task (cpu_scale 20) overflows the 10-frame queue: counted, not lost silently."""
+    """A slow ranging task (cpu_scale 20) overflows the 10-frame queue: counted, not silent."""
     data = small(nodes=12, duration_s=3.0)
     data["medium"] = {"rx": {"cpu_scale": 20.0}}
     result = Simulation(parse_scenario(data)).run()
@@ -113,10 +111,16 @@ def test_overloaded_receive_queue_drops_frames() -> None:
 def test_every_frame_in_range_is_received_or_lost_with_a_reason() -> None:
     result = Simulation(parse_scenario(small(nodes=15))).run()
     totals = result["totals"]
-    assert totals["frames_received"] + sum(totals["losses"].values()) == totals[
-        "frames_sent_to_peers"
-    ]
-    assert set(totals["losses"]) <= {"collision", "half-duplex", "per", "random-loss", "queue-overflow"}
+    assert (
+        totals["frames_received"] + sum(totals["losses"].values()) == totals["frames_sent_to_peers"]
+    )
+    assert set(totals["losses"]) <= {
+        "collision",
+        "half-duplex",
+        "per",
+        "random-loss",
+        "queue-overflow",
+    }
 
 
 def test_scenario_typo_is_one_line_error_naming_the_field(tmp_path: Path) -> None:

@@ -53,7 +53,9 @@ def test_fig10_mismatch(tmp_path: Path) -> None:
 
 
 def test_accuracy_motion(tmp_path: Path) -> None:
-    got = {(r["direction"], r["kind"]): float(r["mean_cm"]) for r in rows("accuracy-motion", tmp_path)}
+    got = {
+        (r["direction"], r["kind"]): float(r["mean_cm"]) for r in rows("accuracy-motion", tmp_path)
+    }
     assert got[("away", "regular")] > 0 and got[("away", "compensatory")] > 0
     assert got[("closing", "regular")] < 0 and got[("closing", "compensatory")] < 0
     for direction in ("away", "closing"):
