@@ -483,7 +483,7 @@ def test_matches_brute_force_oracle(
 ) -> None:
     rnd = Random(seed)
     pos = {i: (rnd.uniform(0, 50), rnd.uniform(0, 10), 0.0) for i in range(nodes)}
-    ch = ChannelConfig(capture_db=capture, turnaround_s=turnaround)
+    ch = ChannelConfig(capture_db=capture, turnaround_s=turnaround, collision_model="overlap")
     m = Medium(PhyConfig(), ch, RangingErrorConfig(sigma_m=0.0), Random(0))
     # Random starts in order; a node never overlaps its own frames; completion at each end.
     t = 0.0
