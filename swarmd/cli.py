@@ -13,11 +13,15 @@ import json
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO
+from typing import TYPE_CHECKING, TextIO, TypeVar
 
 if TYPE_CHECKING:
+    from pydantic import BaseModel
+
     from swarmd.mac.ranging import RangingConfig
     from swarmd.sim.scenario import Scenario
+
+_M = TypeVar("_M", bound="BaseModel")
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -144,10 +148,83 @@ def cmd_experiment(args: argparse.Namespace, out: TextIO) -> int:
     return EXIT_OK
 
 
-def cmd_demo(args: argparse.Namespace, out: TextIO) -> int:
-    from swarmd.demo import run_offline_demo
+def _zenoh_overrides(args: argparse.Namespace) -> dict[str, object]:
+    zenoh: dict[str, object] = {}
+    if getattr(args, "connect", None):
+        zenoh["connect"] = args.connect
+    if getattr(args, "listen", None):
+        zenoh["listen"] = args.listen
+    if getattr(args, "mode", None):
+        zenoh["mode"] = args.mode
+    return {"zenoh": zenoh} if zenoh else {}
 
-    return run_offline_demo(nodes=args.nodes, duration_s=args.duration, seed=args.seed, out=out)
+
+def _load_config(model: type[_M], args: argparse.Namespace, overrides: dict[str, object]) -> _M:
+    from swarmd.config import ConfigError, load
+
+    try:
+        return load(model, Path(args.config) if args.config else None, overrides=overrides)
+    except ConfigError as exc:
+        raise InputError(str(exc)) from exc
+
+
+def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
+    import asyncio
+
+    from swarmd.config import NodeConfig
+    from swarmd.daemon import run_node
+
+    overrides = _zenoh_overrides(args)
+    if args.address is not None:
+        overrides["node"] = {"address": args.address}
+    if args.swarm:
+        overrides["swarm"] = args.swarm
+    config = _load_config(NodeConfig, args, overrides)
+    return asyncio.run(run_node(config))
+
+
+def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
+    import asyncio
+
+    from swarmd.config import WorldConfig
+    from swarmd.world import run_world
+
+    overrides = _zenoh_overrides(args)
+    if args.swarm:
+        overrides["swarm"] = args.swarm
+    if args.nodes is not None:
+        overrides["nodes"] = args.nodes
+    config = _load_config(WorldConfig, args, overrides)
+    return asyncio.run(run_world(config))
+
+
+def cmd_router(args: argparse.Namespace, out: TextIO) -> int:
+    import asyncio
+
+    from swarmd.config import RouterConfig
+    from swarmd.daemon import run_router
+
+    overrides = _zenoh_overrides(args)
+    if overrides:
+        overrides["zenoh"] = {"mode": "router", **overrides["zenoh"]}  # type: ignore[dict-item]
+    config = _load_config(RouterConfig, args, overrides)
+    return asyncio.run(run_router(config))
+
+
+def cmd_demo(args: argparse.Namespace, out: TextIO) -> int:
+    from swarmd.demo import run_live_demo, run_offline_demo
+
+    if args.nodes < 2 or args.duration <= 0:
+        raise InputError("--nodes must be >= 2 and --duration > 0")
+    if args.offline:
+        return run_offline_demo(
+            nodes=args.nodes, duration_s=args.duration, seed=args.seed, out=out
+        )
+    plot = Path(args.plot) if args.plot else None
+    return run_live_demo(
+        nodes=args.nodes, duration_s=args.duration, listen=args.listen, swarm=args.swarm,
+        out=out, plot=plot,
+    )  # fmt: skip
 
 
 def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
@@ -236,15 +313,75 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_experiment)
 
+    def zenoh_flags(p: argparse.ArgumentParser, listen: bool = False) -> None:
+        p.add_argument(
+            "--connect", action="append", metavar="ENDPOINT",
+            help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+        )  # fmt: skip
+        if listen:
+            p.add_argument(
+                "--listen", action="append", metavar="ENDPOINT",
+                help="zenoh endpoint to listen on (repeatable)",
+            )  # fmt: skip
+
+    p = sub.add_parser(
+        "run",
+        help="run one node (a robot's radio, ranging and published state)",
+        description="Run a node until SIGTERM/SIGINT. Configuration: --config NODE.toml "
+        "(see configs/node.example.toml), then SWARMD_* environment variables "
+        "(SWARMD_NODE__ADDRESS=3), then these flags.",
+    )
+    p.add_argument("--config", help="node configuration (TOML)")
+    p.add_argument("--address", type=int, default=None, help="node address 1..254")
+    p.add_argument("--swarm", default=None, help="swarm name")
+    zenoh_flags(p, listen=True)
+    p.add_argument("--mode", choices=["client", "peer"], default=None, help="zenoh mode")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser(
+        "world",
+        help="run the virtual radio medium and world of a virtual swarm",
+        description="Plays the radio channel (the simulator's medium model in real time) and "
+        "the world (positions, clocks) for nodes using the zenoh backend; publishes ground "
+        "truth on swarmd/<swarm>/world/truth.",
+    )
+    p.add_argument("--config", help="world configuration (TOML, see configs/world.example.toml)")
+    p.add_argument("--swarm", default=None, help="swarm name")
+    p.add_argument("--nodes", type=int, default=None, help="nodes placed by the mobility model")
+    zenoh_flags(p)
+    p.set_defaults(func=cmd_world)
+
+    p = sub.add_parser(
+        "router",
+        help="run a zenoh router (for multi-machine swarms)",
+        description="zenoh's own router mode, embedded: nodes and worlds connect to it in client "
+        "mode; routers on several machines connect to each other with --connect.",
+    )
+    p.add_argument("--config", help="router configuration (TOML)")
+    zenoh_flags(p, listen=True)
+    p.set_defaults(func=cmd_router)
+
     p = sub.add_parser(
         "demo",
-        help="generate a trace for a few nodes and replay it with SRv2",
-        description="Generate a delivery trace for a few static nodes with clock offsets, drift "
-        "and losses, replay it with SRv2 and print distances against truth.",
+        help="a virtual swarm: router + world + N nodes, then distances vs truth",
+        description="Start a zenoh router (listening on --listen), the virtual world and N "
+        "nodes as real processes, let them range for --duration seconds (join with "
+        "'swarmd watch --connect ENDPOINT' meanwhile), then print a summary of distances "
+        "against truth and write a PNG of distance vs time per pair. --offline instead "
+        "generates a synthetic trace and replays it with SRv2 (no processes, no network).",
     )
-    p.add_argument("--nodes", type=int, default=5, help="number of nodes (default 5)")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds of trace (default 20)")
-    p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    p.add_argument("--nodes", type=int, default=8, help="number of nodes (default 8)")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
+    p.add_argument(
+        "--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
+        help="the router's endpoint (default tcp/127.0.0.1:7447)",
+    )  # fmt: skip
+    p.add_argument("--swarm", default="demo", help="swarm name (default demo)")
+    p.add_argument(
+        "--plot", default="swarmd-demo.png", help="PNG of distance vs time (default swarmd-demo.png)"
+    )
+    p.add_argument("--offline", action="store_true", help="trace replay instead of processes")
+    p.add_argument("--seed", type=int, default=1, help="random seed of --offline (default 1)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser(

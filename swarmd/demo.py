@@ -1,10 +1,15 @@
-"""The offline demo: a synthetic swarm trace replayed with SRv2, distances against truth."""
+"""The demos: a live virtual swarm (``swarmd demo``) and an offline trace replay (``--offline``)."""
 
 from __future__ import annotations
 
+import json
+import signal
 import statistics
+import subprocess
+import sys
 import time
-from typing import TextIO
+from pathlib import Path
+from typing import Any, TextIO
 
 from swarmd.mac.ranging import RangingConfig
 from swarmd.replay import Replay
@@ -63,3 +68,170 @@ def run_offline_demo(*, nodes: int, duration_s: float, seed: int, out: TextIO) -
             f"(error = truth - measured)\n"
         )
     return 0
+
+
+# -- the live demo: router + world + N nodes as real processes ------------------------------------
+
+
+def _spawn(args: list[str], env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "swarmd", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        env=env,
+    )
+
+
+def run_live_demo(
+    *, nodes: int, duration_s: float, listen: str, swarm: str, out: TextIO, plot: Path | None
+) -> int:
+    """``swarmd demo``: a virtual swarm of ``nodes`` processes for ``duration_s``, then a summary."""
+    import asyncio
+
+    endpoint = listen
+    procs: list[subprocess.Popen[bytes]] = []
+    samples: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    truth: dict[str, tuple[float, float, float]] = {}
+    try:
+        procs.append(_spawn(["router", "--listen", endpoint]))
+        procs.append(
+            _spawn(["world", "--swarm", swarm, "--nodes", str(nodes), "--connect", endpoint])
+        )
+        for addr in range(1, nodes + 1):
+            procs.append(
+                _spawn(["run", "--address", str(addr), "--swarm", swarm, "--connect", endpoint])
+            )
+        out.write(
+            f"swarmd demo: router on {endpoint}, world and {nodes} nodes in swarm {swarm!r} for "
+            f"{duration_s:g} s\n  watch it live:  swarmd watch --connect {endpoint} --swarm {swarm}\n"
+        )
+        out.flush()
+        asyncio.run(_collect(endpoint, swarm, duration_s, samples, truth))
+    finally:
+        for proc in reversed(procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in procs:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    failed = [p for p in procs if p.returncode not in (0, -signal.SIGTERM)]
+    for proc in failed:
+        err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+        out.write(f"process {proc.args!r} exited with {proc.returncode}: {err[-400:]}\n")
+    _summarise(samples, truth, out)
+    if plot is not None and samples:
+        _plot_live(samples, truth, plot)
+        out.write(f"\ndistance vs time per pair: {plot}\n")
+    return 1 if failed or not samples else 0
+
+
+async def _collect(
+    endpoint: str,
+    swarm: str,
+    duration_s: float,
+    samples: dict[tuple[int, int], list[tuple[float, float]]],
+    truth: dict[str, tuple[float, float, float]],
+) -> None:
+    import asyncio
+
+    from swarmd.config import ZenohSection, zenoh_config
+    from swarmd.daemon import close_session, open_session
+
+    session = await open_session(zenoh_config(ZenohSection(connect=[endpoint])))
+    loop = asyncio.get_running_loop()
+
+    def on_range(sample: Any) -> None:
+        payload = json.loads(sample.payload.to_bytes())
+        loop.call_soon_threadsafe(
+            samples.setdefault((payload["node"], payload["peer"]), []).append,
+            (payload["t"], payload["distance_m"]),
+        )
+
+    def on_truth(sample: Any) -> None:
+        positions = json.loads(sample.payload.to_bytes())["positions"]
+        loop.call_soon_threadsafe(truth.update, positions)
+
+    subs = [
+        session.declare_subscriber(f"swarmd/{swarm}/*/range", on_range),
+        session.declare_subscriber(f"swarmd/{swarm}/world/truth", on_truth),
+    ]
+    try:
+        await asyncio.sleep(duration_s)
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        await close_session(session)
+
+
+def _true_distance(truth: dict[str, tuple[float, float, float]], a: int, b: int) -> float | None:
+    pa, pb = truth.get(str(a)), truth.get(str(b))
+    if pa is None or pb is None:
+        return None
+    return float(sum((x - y) ** 2 for x, y in zip(pa, pb, strict=True)) ** 0.5)
+
+
+def _summarise(
+    samples: dict[tuple[int, int], list[tuple[float, float]]],
+    truth: dict[str, tuple[float, float, float]],
+    out: TextIO,
+) -> None:
+    header = f"{'pair':>7} {'truth m':>8} {'mean m':>8} {'MAE cm':>7} {'distances':>9} {'rate Hz':>8}"
+    out.write("\n" + header + "\n" + "-" * len(header) + "\n")
+    errors: list[float] = []
+    for (node, peer), rows in sorted(samples.items()):
+        d = [m for _, m in rows]
+        span = rows[-1][0] - rows[0][0] if len(rows) > 1 else 0.0
+        true_d = _true_distance(truth, node, peer)
+        mae = ""
+        if true_d is not None:
+            pair_err = [true_d - m for m in d]
+            errors.extend(pair_err)
+            mae = f"{statistics.mean(abs(e) for e in pair_err) * 100:.2f}"
+        out.write(
+            f"{node:>3}<-{peer:<3} {true_d if true_d is not None else float('nan'):>8.3f} "
+            f"{statistics.mean(d):>8.3f} {mae:>7} {len(d):>9} "
+            f"{(len(d) - 1) / span if span > 0 else 0.0:>8.1f}\n"
+        )
+    if errors:
+        out.write(
+            f"\nall pairs: {len(errors)} distances, mean error "
+            f"{statistics.mean(errors) * 100:+.2f} cm, MAE "
+            f"{statistics.mean(abs(e) for e in errors) * 100:.2f} cm (truth - measured)\n"
+        )
+
+
+def _plot_live(
+    samples: dict[tuple[int, int], list[tuple[float, float]]],
+    truth: dict[str, tuple[float, float, float]],
+    path: Path,
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pairs = sorted(p for p in samples if p[0] < p[1])[:12]
+    cols = 3
+    rows = max(1, (len(pairs) + cols - 1) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 2.6 * rows), squeeze=False)
+    t0 = min(t for rows_ in samples.values() for t, _ in rows_)
+    for ax, (a, b) in zip(axes.flat, pairs, strict=False):
+        for key_, colour in (((a, b), "tab:red"), ((b, a), "tab:blue")):
+            pts = samples.get(key_, [])
+            ax.plot([t - t0 for t, _ in pts], [d for _, d in pts], ".", ms=2, color=colour,
+                    label=f"{key_[0]} ranging {key_[1]}")  # fmt: skip
+        true_d = _true_distance(truth, a, b)
+        if true_d is not None:
+            ax.axhline(true_d, color="black", lw=1, label="truth")
+        ax.set_title(f"{a} - {b}", fontsize=9)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=6)
+    for ax in list(axes.flat)[len(pairs) :]:
+        ax.axis("off")
+    fig.supxlabel("time (s)")
+    fig.supylabel("distance (m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

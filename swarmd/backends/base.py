@@ -1,0 +1,143 @@
+"""The backend interface: what the runtime needs of a radio, whatever the radio is.
+
+A backend sends broadcast frames and reports, in the radio's own 40-bit clock,
+when each one left the antenna; it delivers received frames with their RX
+timestamps and link quality; and it says whether it is healthy. Three kinds
+implement it: the zenoh virtual medium, a DW3000 module over a serial port and
+a Crazyflie over cflib. Each is chosen by name in the node's configuration and
+imported only when chosen (:func:`load_backend`), so a node never needs the
+libraries of the backends it does not use.
+
+Everything a backend reports arrives on one asyncio queue, in order, as
+:data:`BackendEvent` values; the runtime is the queue's only reader. Backends
+run their own I/O (serial reads, zenoh callbacks) and hand results to the loop
+thread-safely; none of their callbacks ever blocks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any, NamedTuple, Protocol
+
+
+class LinkQuality(NamedTuple):
+    """Receive diagnostics of one frame (DW3000: first-path and total receive power)."""
+
+    rx_power_dbm: float | None = None
+    fp_power_dbm: float | None = None
+
+
+class RxFrame(NamedTuple):
+    """A frame the radio received."""
+
+    data: bytes
+    #: RX timestamp in the radio's 40-bit clock.
+    rx_ts: int
+    quality: LinkQuality = LinkQuality()
+
+
+class TxDone(NamedTuple):
+    """The outcome of one :meth:`Backend.transmit` request."""
+
+    #: The handle :meth:`Backend.transmit` returned.
+    handle: int
+    #: TX timestamp in the radio's 40-bit clock (None when the frame was not sent).
+    tx_ts: int | None
+    #: "ok", or why it was not sent: "late" (a delayed TX whose time had passed),
+    #: "busy", "backend-down".
+    status: str = "ok"
+
+
+class BackendState(StrEnum):
+    UP = "up"
+    DOWN = "down"
+    CONNECTING = "connecting"
+
+
+class StateChanged(NamedTuple):
+    """The backend went up or down (a lost serial port, a world that restarted)."""
+
+    state: BackendState
+    detail: str = ""
+
+
+BackendEvent = RxFrame | TxDone | StateChanged
+
+
+@dataclass(slots=True)
+class BackendHealth:
+    """Counters every backend keeps; published in the node's ``health``."""
+
+    state: BackendState = BackendState.CONNECTING
+    tx_requested: int = 0
+    tx_done: int = 0
+    tx_failed: dict[str, int] = field(default_factory=dict)
+    rx_frames: int = 0
+    #: Bytes or messages from the device/medium that could not be used, by reason.
+    dropped: dict[str, int] = field(default_factory=dict)
+    reconnects: int = 0
+    detail: str = ""
+
+    def drop(self, reason: str) -> None:
+        self.dropped[reason] = self.dropped.get(reason, 0) + 1
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "state": self.state.value,
+            "tx_requested": self.tx_requested,
+            "tx_done": self.tx_done,
+            "tx_failed": dict(self.tx_failed),
+            "rx_frames": self.rx_frames,
+            "dropped": dict(self.dropped),
+            "reconnects": self.reconnects,
+            "detail": self.detail,
+        }
+
+
+class Backend(Protocol):
+    """A radio. All methods are called from the event loop's thread."""
+
+    #: The registry name ("zenoh", "serial", "crazyflie").
+    name: str
+    #: Events, in order; only the runtime reads this queue.
+    events: asyncio.Queue[BackendEvent]
+    health: BackendHealth
+
+    async def start(self) -> None:
+        """Connect (or start connecting: a backend may come up later and say so)."""
+
+    async def close(self) -> None:
+        """Stop all I/O and release the device. Idempotent."""
+
+    def transmit(self, frame: bytes, at_ts: int | None = None) -> int:
+        """Queue a broadcast frame; returns a handle that a later :class:`TxDone` carries.
+
+        ``at_ts``: send when the radio's own clock reads this 40-bit value
+        (delayed TX, as the DW3000 offers); None sends as soon as possible.
+        """
+        ...
+
+    def radio_time(self) -> int | None:
+        """The radio's 40-bit clock now, as well as the backend knows it (for delayed TX)."""
+        ...
+
+
+#: Backend name -> "module:factory". The factory is called as ``factory(config, session=...)``.
+REGISTRY = {
+    "zenoh": "swarmd.backends.zenoh_medium:ZenohMediumBackend",
+    "serial": "swarmd.backends.serial_dw3000:SerialBackend",
+    "crazyflie": "swarmd.backends.crazyflie:CrazyflieBackend",
+}
+
+
+def load_backend(name: str) -> Any:
+    """The factory of backend ``name``, imported now (so unused backends cost nothing)."""
+    try:
+        target = REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown backend {name!r}; one of: {', '.join(REGISTRY)}") from None
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)

@@ -1,0 +1,186 @@
+"""Configuration of the daemon's processes: node, world and router.
+
+Pydantic models, strict (``extra="forbid"``: a typo is an error naming the
+field), loaded from TOML and overridable by ``SWARMD_*`` environment variables
+and command-line flags, in that order of precedence (flags win). Loading never
+opens a port; a bad file or value raises :class:`ConfigError` with one line
+naming the field, which the CLI turns into exit code 2 before starting anything.
+
+Environment overrides name a field by its path with ``__`` between sections:
+``SWARMD_NODE__ADDRESS=3``, ``SWARMD_ZENOH__CONNECT='["tcp/router:7447"]'``
+(values are parsed as JSON when they parse, else taken as strings).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from swarmd.sim.scenario import (
+    ClockSection,
+    MediumSection,
+    MobilitySection,
+    RangingSection,
+    ScheduleSection,
+    format_validation_error,
+)
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ZenohSection(_Strict):
+    """How a process joins the zenoh network. Every endpoint is explicit."""
+
+    #: "client" connects to routers; "peer" talks to peers directly; "router" (swarmd router).
+    mode: Literal["client", "peer", "router"] = "client"
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = Field(default_factory=list)
+    #: Multicast scouting (off: endpoints are explicit).
+    multicast_scouting: bool = False
+    #: Extra zenoh configuration (JSON5 values by key path), e.g. TLS or user/password.
+    extra: dict[str, Any] = Field(default_factory=dict)
+
+
+class NodeSection(_Strict):
+    #: The node's address, 1..254 (its ``<node>`` in the key space).
+    address: int = Field(ge=1, le=254)
+    #: Radio backend: "zenoh" (virtual medium), "serial" (DW3000 module), "crazyflie".
+    backend: Literal["zenoh", "serial", "crazyflie"] = "zenoh"
+
+
+class PublishSection(_Strict):
+    #: Publish ``neighbors`` and ``health`` this often, s.
+    interval_s: float = Field(1.0, gt=0)
+
+
+class NodeConfig(_Strict):
+    """One ``swarmd run`` process: a robot's radio, ranging and state publishing."""
+
+    swarm: str = Field("demo", pattern=r"^[A-Za-z0-9_-]+$")
+    node: NodeSection
+    zenoh: ZenohSection = ZenohSection()
+    ranging: RangingSection = RangingSection()
+    schedule: ScheduleSection = ScheduleSection()
+    publish: PublishSection = PublishSection()
+    #: Backend-specific settings (validated by the backend itself).
+    backends: dict[str, dict[str, Any]] = Field(default_factory=dict)
+
+
+class WorldConfig(_Strict):
+    """The ``swarmd world`` process: the virtual radio channel and world of a swarm."""
+
+    swarm: str = Field("demo", pattern=r"^[A-Za-z0-9_-]+$")
+    zenoh: ZenohSection = ZenohSection()
+    seed: int = 1
+    #: Nodes the mobility model places (addresses 1..nodes); others get a random spot.
+    nodes: int = Field(8, ge=1, le=254)
+    medium: MediumSection = MediumSection()
+    clocks: ClockSection = ClockSection()
+    mobility: MobilitySection = MobilitySection()
+    #: Ground truth publishing rate, Hz.
+    truth_hz: float = Field(10.0, gt=0)
+    #: How far ahead of real time the world schedules an immediate transmission, s.
+    tx_latency_s: float = Field(0.002, ge=0)
+
+
+class RouterConfig(_Strict):
+    """The ``swarmd router`` process: zenoh's own router mode."""
+
+    zenoh: ZenohSection = ZenohSection(
+        mode="router", connect=[], listen=["tcp/127.0.0.1:7447"]
+    )
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message is one line naming the field."""
+
+
+_M = TypeVar("_M", bound=BaseModel)
+
+
+def _set_path(data: dict[str, Any], path: list[str], value: Any) -> None:
+    for part in path[:-1]:
+        child = data.get(part)
+        if not isinstance(child, dict):
+            child = data[part] = {}
+        data = child
+    data[path[-1]] = value
+
+
+def env_overrides(environ: Mapping[str, str], prefix: str = "SWARMD_") -> dict[str, Any]:
+    """``SWARMD_A__B=v`` -> ``{"a": {"b": v}}``, with JSON values where they parse."""
+    out: dict[str, Any] = {}
+    for name, raw in environ.items():
+        if not name.startswith(prefix) or name == prefix:
+            continue
+        path = name[len(prefix) :].lower().split("__")
+        try:
+            value: Any = json.loads(raw)
+        except ValueError:
+            value = raw
+        _set_path(out, path, value)
+    return out
+
+
+def merge(base: dict[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """Deep merge of nested dicts; ``override`` wins."""
+    out = dict(base)
+    for k, v in override.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load(
+    model: type[_M],
+    path: Path | None,
+    *,
+    environ: Mapping[str, str] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> _M:
+    """Load ``model`` from a TOML file (or defaults), then env, then explicit overrides."""
+    data: dict[str, Any] = {}
+    source = str(path) if path is not None else "configuration"
+    if path is not None:
+        try:
+            data = tomllib.loads(path.read_text())
+        except OSError as exc:
+            raise ConfigError(f"{path}: {exc.strerror or exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    data = merge(data, env_overrides(os.environ if environ is None else environ))
+    if overrides:
+        data = merge(data, overrides)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(source, exc)) from None
+
+
+def zenoh_config(section: ZenohSection) -> Any:
+    """A ``zenoh.Config`` from a section (imports zenoh: only processes that use it call this)."""
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(section.mode))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(section.multicast_scouting))
+    cfg.insert_json5("connect/endpoints", json.dumps(section.connect))
+    if section.listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(section.listen))
+    if section.mode == "client":
+        # Wait for routers that are not up yet, and keep retrying after they go away.
+        cfg.insert_json5("connect/timeout_ms", "-1")
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
+    for key_path, value in section.extra.items():
+        cfg.insert_json5(key_path, json.dumps(value))
+    return cfg
