@@ -217,9 +217,7 @@ def cmd_demo(args: argparse.Namespace, out: TextIO) -> int:
     if args.nodes < 2 or args.duration <= 0:
         raise InputError("--nodes must be >= 2 and --duration > 0")
     if args.offline:
-        return run_offline_demo(
-            nodes=args.nodes, duration_s=args.duration, seed=args.seed, out=out
-        )
+        return run_offline_demo(nodes=args.nodes, duration_s=args.duration, seed=args.seed, out=out)
     plot = Path(args.plot) if args.plot else None
     return run_live_demo(
         nodes=args.nodes, duration_s=args.duration, listen=args.listen, swarm=args.swarm,
@@ -378,7 +376,9 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--swarm", default="demo", help="swarm name (default demo)")
     p.add_argument(
-        "--plot", default="swarmd-demo.png", help="PNG of distance vs time (default swarmd-demo.png)"
+        "--plot",
+        default="swarmd-demo.png",
+        help="PNG of distance vs time (default swarmd-demo.png)",
     )
     p.add_argument("--offline", action="store_true", help="trace replay instead of processes")
     p.add_argument("--seed", type=int, default=1, help="random seed of --offline (default 1)")

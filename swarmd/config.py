@@ -94,9 +94,7 @@ class WorldConfig(_Strict):
 class RouterConfig(_Strict):
     """The ``swarmd router`` process: zenoh's own router mode."""
 
-    zenoh: ZenohSection = ZenohSection(
-        mode="router", connect=[], listen=["tcp/127.0.0.1:7447"]
-    )
+    zenoh: ZenohSection = ZenohSection(mode="router", connect=[], listen=["tcp/127.0.0.1:7447"])
 
 
 class ConfigError(ValueError):

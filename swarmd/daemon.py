@@ -65,6 +65,7 @@ async def run_node(config: NodeConfig, stop: asyncio.Event | None = None) -> int
                     last[0] = now
 
             node.on_tick = tick
+
         def ready() -> None:
             notifier.ready(f"node {config.node.address} ranging")
 

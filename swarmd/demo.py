@@ -177,7 +177,9 @@ def _summarise(
     truth: dict[str, tuple[float, float, float]],
     out: TextIO,
 ) -> None:
-    header = f"{'pair':>7} {'truth m':>8} {'mean m':>8} {'MAE cm':>7} {'distances':>9} {'rate Hz':>8}"
+    header = (
+        f"{'pair':>7} {'truth m':>8} {'mean m':>8} {'MAE cm':>7} {'distances':>9} {'rate Hz':>8}"
+    )
     out.write("\n" + header + "\n" + "-" * len(header) + "\n")
     errors: list[float] = []
     for (node, peer), rows in sorted(samples.items()):

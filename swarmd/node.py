@@ -178,7 +178,11 @@ class Node:
             stop_wait.cancel()
 
     def _next_deadline(self, deadline: float, now: float) -> float:
-        proto = self.core.period(self.period.period_s) if self.period.kind is PeriodKind.ADAPTIVE else None
+        proto = (
+            self.core.period(self.period.period_s)
+            if self.period.kind is PeriodKind.ADAPTIVE
+            else None
+        )
         nxt = deadline + self.period.next_interval(self.rng, proto)
         if nxt < now:  # fell more than a period behind (a stalled loop): restart the schedule
             nxt = now + self.period.next_interval(self.rng, proto)
@@ -262,7 +266,9 @@ class Node:
             )
             for n in self.core.neighbors()
         ]  # fmt: skip
-        publisher.put("neighbors", NeighborsPayload(node=self.address, t=self._wall(), neighbors=neighbors))
+        publisher.put(
+            "neighbors", NeighborsPayload(node=self.address, t=self._wall(), neighbors=neighbors)
+        )
         publisher.put("health", self.health(now))
         self._lag_max = 0.0
 

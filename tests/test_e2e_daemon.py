@@ -123,7 +123,9 @@ def swarm() -> Iterator[Swarm]:
         session.declare_subscriber(f"swarmd/{SWARM}/{what}", sw.on_sample)
         for what in ("*/range", "*/neighbors", "*/health", "world/truth")
     ] + [
-        session.liveliness().declare_subscriber(f"swarmd/{SWARM}/*/alive", sw.on_alive, history=True),
+        session.liveliness().declare_subscriber(
+            f"swarmd/{SWARM}/*/alive", sw.on_alive, history=True
+        ),
     ]
     try:
         sw.spawn_world()
@@ -148,9 +150,9 @@ def all_pairs(nodes: list[int]) -> set[tuple[int, int]]:
 
 def test_every_node_ranges_with_every_neighbour_within_3s(swarm: Swarm) -> None:
     start = time.monotonic()
-    assert swarm.wait(lambda: all_pairs(NODES) <= swarm.ranged_pairs(start) and bool(swarm.truth), 3.0), (
-        all_pairs(NODES) - swarm.ranged_pairs(start)
-    )
+    assert swarm.wait(
+        lambda: all_pairs(NODES) <= swarm.ranged_pairs(start) and bool(swarm.truth), 3.0
+    ), all_pairs(NODES) - swarm.ranged_pairs(start)
     time.sleep(1.0)
     with swarm.lock:
         recent = [r for r in swarm.ranges if r["_rx"] >= start]
