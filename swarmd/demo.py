@@ -85,7 +85,7 @@ def _spawn(args: list[str], env: dict[str, str] | None = None) -> subprocess.Pop
 def run_live_demo(
     *, nodes: int, duration_s: float, listen: str, swarm: str, out: TextIO, plot: Path | None
 ) -> int:
-    """``swarmd demo``: a virtual swarm of ``nodes`` processes for ``duration_s``, then a summary."""
+    """``swarmd demo``: a virtual swarm of ``nodes`` processes for ``duration_s``, then a report."""
     import asyncio
 
     endpoint = listen
@@ -102,11 +102,14 @@ def run_live_demo(
                 _spawn(["run", "--address", str(addr), "--swarm", swarm, "--connect", endpoint])
             )
         out.write(
-            f"swarmd demo: router on {endpoint}, world and {nodes} nodes in swarm {swarm!r} for "
-            f"{duration_s:g} s\n  watch it live:  swarmd watch --connect {endpoint} --swarm {swarm}\n"
+            f"swarmd demo: router on {endpoint}, world and {nodes} nodes in swarm {swarm!r}, "
+            f"ranging for {duration_s:g} s once all are up\n"
+            f"  watch it live:  swarmd watch --connect {endpoint} --swarm {swarm}\n"
         )
         out.flush()
-        asyncio.run(_collect(endpoint, swarm, duration_s, samples, truth))
+        asyncio.run(_collect(endpoint, swarm, nodes, duration_s, samples, truth))
+    except RuntimeError as exc:
+        out.write(f"swarmd demo: {exc}\n")
     finally:
         for proc in reversed(procs):
             if proc.poll() is None:
@@ -130,6 +133,7 @@ def run_live_demo(
 async def _collect(
     endpoint: str,
     swarm: str,
+    nodes: int,
     duration_s: float,
     samples: dict[tuple[int, int], list[tuple[float, float]]],
     truth: dict[str, tuple[float, float, float]],
@@ -153,15 +157,35 @@ async def _collect(
         positions = json.loads(sample.payload.to_bytes())["positions"]
         loop.call_soon_threadsafe(truth.update, positions)
 
-    subs = [
-        session.declare_subscriber(f"swarmd/{swarm}/*/range", on_range),
-        session.declare_subscriber(f"swarmd/{swarm}/world/truth", on_truth),
-    ]
+    alive: set[str] = set()
+    all_up = asyncio.Event()
+
+    def on_alive(sample: Any) -> None:
+        def update() -> None:
+            alive.add(str(sample.key_expr).split("/")[2])
+            if len(alive) >= nodes:
+                all_up.set()
+
+        loop.call_soon_threadsafe(update)
+
+    token_sub = session.liveliness().declare_subscriber(
+        f"swarmd/{swarm}/*/alive", on_alive, history=True
+    )
     try:
+        try:
+            await asyncio.wait_for(all_up.wait(), timeout=60.0)
+        except TimeoutError:
+            raise RuntimeError(f"only nodes {sorted(alive)} came up within 60 s") from None
+        samples.clear()
+        subs = [
+            session.declare_subscriber(f"swarmd/{swarm}/*/range", on_range),
+            session.declare_subscriber(f"swarmd/{swarm}/world/truth", on_truth),
+        ]
         await asyncio.sleep(duration_s)
-    finally:
         for sub in subs:
             sub.undeclare()
+    finally:
+        token_sub.undeclare()
         await close_session(session)
 
 
