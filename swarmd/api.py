@@ -16,6 +16,7 @@ Key space, for swarm ``<swarm>`` and node ``<node>`` (its decimal address):
 ``swarmd/<swarm>/<node>/alive``        liveliness token
 ``swarmd/<swarm>/<node>/status``       queryable: config summary, uptime, counters
 ``swarmd/<swarm>/world/truth``         ground truth of a virtual world, ~10 Hz
+``swarmd/<swarm>/world/alive``         liveliness token of the world process
 ``swarmd/<swarm>/world/medium/**``     the virtual radio medium's own traffic
 =====================================  ===========================================
 """
@@ -39,97 +40,100 @@ def world_key(swarm: str, leaf: str) -> str:
     return f"{PREFIX}/{swarm}/world/{leaf}"
 
 
+def _f(description: str, **kw: Any) -> Any:
+    """A field with its description (units included): it reaches the JSON Schemas."""
+    return Field(description=description, **kw)
+
+
 class _Payload(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    #: Publishing node's address (``"world"`` for the world process).
-    node: int | Literal["world"]
-    #: Unix time of the sample, s.
-    t: float
+    t: float = _f("Unix time of the sample, s")
 
 
-class RangePayload(_Payload):
+class _NodePayload(_Payload):
+    node: int = _f("address of the publishing node, 1..254", ge=1, le=254)
+
+
+class RangePayload(_NodePayload):
     """``swarmd/<swarm>/<node>/range``: one distance, as soon as it is computed."""
 
-    peer: int = Field(ge=1, le=254)
-    distance_m: float
-    kind: Literal["regular", "compensatory"]
-    #: Sequence number of the peer's message whose reception completed it.
-    seq: int = Field(ge=1)
-    #: Time of flight in DW3000 ticks (15.65 ps), after antenna-delay correction.
-    tof_ticks: int
+    peer: int = _f("the neighbour ranged with, 1..254", ge=1, le=254)
+    distance_m: float = _f("distance, m")
+    kind: Literal["regular", "compensatory"] = _f(
+        "regular: send-receive-send; compensatory: receive-send-receive (SRv2)"
+    )
+    seq: int = _f("sequence number of the peer's message whose reception completed it", ge=1)
+    tof_ticks: int = _f("time of flight, DW3000 ticks of 15.65 ps, after antenna-delay correction")
 
 
 class NeighborEntry(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    peer: int = Field(ge=1, le=254)
-    #: Unix time the peer was last heard.
-    last_heard: float | None
-    frames_received: int = Field(ge=0)
-    distances: int = Field(ge=0)
-    #: The peer's observed transmission period, s.
-    period_s: float
-    #: The last distance to the peer, m.
-    distance_m: float | None
+    peer: int = _f("neighbour address", ge=1, le=254)
+    last_heard: float | None = _f("Unix time the neighbour was last heard, s")
+    frames_received: int = _f("frames received from it", ge=0)
+    distances: int = _f("distances computed with it", ge=0)
+    period_s: float = _f("its observed transmission period, s")
+    distance_m: float | None = _f("the last distance to it, m")
 
 
-class NeighborsPayload(_Payload):
+class NeighborsPayload(_NodePayload):
     """``swarmd/<swarm>/<node>/neighbors``: the node's neighbour table, about once a second."""
 
-    neighbors: list[NeighborEntry]
+    neighbors: list[NeighborEntry] = _f("one entry per live neighbour, by address")
 
 
 class BackendHealthPayload(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    name: str
-    state: Literal["up", "down", "connecting"]
-    tx_requested: int
-    tx_done: int
-    tx_failed: dict[str, int]
-    rx_frames: int
-    dropped: dict[str, int]
-    reconnects: int
-    detail: str
+    name: str = _f("backend name: zenoh, serial or crazyflie")
+    state: Literal["up", "down", "connecting"] = _f("whether the radio is usable")
+    tx_requested: int = _f("transmissions asked of the radio")
+    tx_done: int = _f("transmissions the radio confirmed")
+    tx_failed: dict[str, int] = _f("transmissions not sent, by reason")
+    rx_frames: int = _f("frames the radio delivered")
+    dropped: dict[str, int] = _f("unusable input from the radio or medium, by reason")
+    reconnects: int = _f("times the radio came back after being down")
+    detail: str = _f("human-readable state detail")
 
 
-class HealthPayload(_Payload):
+class HealthPayload(_NodePayload):
     """``swarmd/<swarm>/<node>/health``: counters, about once a second."""
 
-    uptime_s: float
-    frames_sent: int
-    frames_received: int
-    #: Frames processed by the ranging core (the rest are in ``dropped``).
-    frames_processed: int
-    #: Received frames not processed, by reason (malformed:<reason>, duplicate, ...).
-    dropped: dict[str, int]
-    distances: int
-    #: Transmissions started more than 5 ms after their deadline.
-    late_tx: int
-    backend: BackendHealthPayload
-    #: Event-loop lag over the last interval, ms.
-    loop_lag_ms: float
+    uptime_s: float = _f("seconds since the node started")
+    frames_sent: int = _f("ranging messages transmitted")
+    frames_received: int = _f("frames received by the ranging core")
+    frames_processed: int = _f("frames the ranging core processed (the rest are in dropped)")
+    dropped: dict[str, int] = _f(
+        "received frames not processed, by reason (malformed:<reason>, duplicate, table-full, ...)"
+    )
+    distances: int = _f("distances computed")
+    late_tx: int = _f("transmissions started more than 5 ms after their deadline")
+    backend: BackendHealthPayload = _f("the radio backend's own counters")
+    loop_lag_ms: float = _f("largest event-loop lag over the last interval, ms")
 
 
-class StatusPayload(_Payload):
+class StatusPayload(_NodePayload):
     """Reply of the ``swarmd/<swarm>/<node>/status`` queryable."""
 
-    version: str
-    uptime_s: float
-    config: dict[str, Any]
-    counters: dict[str, Any]
+    version: str = _f("swarmd version")
+    uptime_s: float = _f("seconds since the node started")
+    config: dict[str, Any] = _f("the node's configuration (secrets redacted)")
+    counters: dict[str, Any] = _f("counters, as in health, plus latency figures")
 
 
 class TruthPayload(_Payload):
     """``swarmd/<swarm>/world/truth``: positions of every node in a virtual world, m."""
 
-    node: Literal["world"] = "world"
-    positions: dict[str, tuple[float, float, float]]
+    node: Literal["world"] = _f("always 'world'", default="world")
+    positions: dict[str, tuple[float, float, float]] = _f(
+        "node address (decimal string) -> [x, y, z] position, m"
+    )
 
 
 #: Payload model per key leaf, for schema generation and validation.
-PAYLOADS: dict[str, type[_Payload]] = {
+PAYLOADS: dict[str, type[BaseModel]] = {
     "range": RangePayload,
     "neighbors": NeighborsPayload,
     "health": HealthPayload,

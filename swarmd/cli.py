@@ -204,11 +204,52 @@ def cmd_router(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.config import RouterConfig
     from swarmd.daemon import run_router
 
-    overrides = _zenoh_overrides(args)
-    if overrides:
-        overrides["zenoh"] = {"mode": "router", **overrides["zenoh"]}  # type: ignore[dict-item]
-    config = _load_config(RouterConfig, args, overrides)
+    config = _load_config(RouterConfig, args, _zenoh_overrides(args))
     return asyncio.run(run_router(config))
+
+
+def cmd_watch(args: argparse.Namespace, out: TextIO) -> int:
+    import asyncio
+
+    from swarmd.watch import run_watch
+
+    if args.refresh <= 0:
+        raise InputError("--refresh must be > 0")
+    return asyncio.run(
+        run_watch(
+            args.connect or ["tcp/127.0.0.1:7447"], args.swarm, out=out,
+            refresh_s=args.refresh, once_after_s=args.once,
+        )
+    )  # fmt: skip
+
+
+def cmd_compose(args: argparse.Namespace, out: TextIO) -> int:
+    from swarmd.compose import compose_file
+
+    try:
+        text = compose_file(args.nodes, swarm=args.swarm, image=args.image, router_port=args.port)
+    except ValueError as exc:
+        raise InputError(str(exc)) from exc
+    if args.out:
+        Path(args.out).write_text(text)
+        out.write(f"wrote {args.out}: router, world and node1..node{args.nodes}\n")
+    else:
+        out.write(text)
+    return EXIT_OK
+
+
+def cmd_schemas(args: argparse.Namespace, out: TextIO) -> int:
+    from swarmd.schemas import check_schemas, write_schemas
+
+    directory = Path(args.dir)
+    if args.check:
+        stale = check_schemas(directory)
+        for name in stale:
+            out.write(f"stale: {name}\n")
+        return EXIT_FAILURE if stale else EXIT_OK
+    for path in write_schemas(directory):
+        out.write(f"{path}\n")
+    return EXIT_OK
 
 
 def cmd_demo(args: argparse.Namespace, out: TextIO) -> int:
@@ -358,6 +399,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="router configuration (TOML)")
     zenoh_flags(p, listen=True)
     p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser(
+        "watch",
+        help="live terminal dashboard of a swarm",
+        description="Subscribe to a swarm's published state and show, refreshing in place: "
+        "nodes, backend state, rates, and the latest distance per pair (with its error "
+        "when a virtual world publishes truth).",
+    )
+    zenoh_flags(p)
+    p.add_argument("--swarm", default="demo", help="swarm name (default demo)")
+    p.add_argument("--refresh", type=float, default=0.5, help="refresh period, s (default 0.5)")
+    p.add_argument(
+        "--once", type=float, default=None, metavar="SECONDS",
+        help="print one frame after SECONDS and exit (for scripts)",
+    )  # fmt: skip
+    p.set_defaults(func=cmd_watch)
+
+    p = sub.add_parser(
+        "compose",
+        help="write a docker-compose file for a virtual swarm",
+        description="A compose file with one zenoh router, the world and node1..nodeN, all in "
+        "client mode; only the router's port is published.",
+    )
+    p.add_argument("--nodes", type=int, required=True, help="number of nodes")
+    p.add_argument("--swarm", default="demo", help="swarm name (default demo)")
+    p.add_argument("--image", default="swarmd:latest", help="image (default swarmd:latest)")
+    p.add_argument("--port", type=int, default=7447, help="router port (default 7447)")
+    p.add_argument("--out", default=None, help="file to write (default: standard output)")
+    p.set_defaults(func=cmd_compose)
+
+    p = sub.add_parser(
+        "schemas",
+        help="write or check the JSON Schemas of the published payloads",
+        description="Write docs/schemas/<leaf>.json from the payload models, or with --check "
+        "list the files that differ from them (exit 1).",
+    )
+    p.add_argument("--dir", default="docs/schemas", help="directory (default docs/schemas)")
+    p.add_argument("--check", action="store_true", help="only check")
+    p.set_defaults(func=cmd_schemas)
 
     p = sub.add_parser(
         "demo",

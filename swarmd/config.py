@@ -33,7 +33,8 @@ from swarmd.sim.scenario import (
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # Numbers coerce to strings: SWARMD_SWARM=123 (parsed as JSON 123) names swarm "123".
+    model_config = ConfigDict(extra="forbid", frozen=True, coerce_numbers_to_str=True)
 
 
 class ZenohSection(_Strict):
@@ -91,10 +92,18 @@ class WorldConfig(_Strict):
     tx_latency_s: float = Field(0.002, ge=0)
 
 
+class RouterZenohSection(ZenohSection):
+    """A router listens, and connects only to the other routers it is told about."""
+
+    mode: Literal["client", "peer", "router"] = "router"
+    connect: list[str] = Field(default_factory=list)
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+
+
 class RouterConfig(_Strict):
     """The ``swarmd router`` process: zenoh's own router mode."""
 
-    zenoh: ZenohSection = ZenohSection(mode="router", connect=[], listen=["tcp/127.0.0.1:7447"])
+    zenoh: RouterZenohSection = RouterZenohSection()
 
 
 class ConfigError(ValueError):
@@ -178,6 +187,9 @@ def zenoh_config(section: ZenohSection) -> Any:
     if section.mode == "client":
         # Wait for routers that are not up yet, and keep retrying after they go away.
         cfg.insert_json5("connect/timeout_ms", "-1")
+    if section.mode == "router":
+        # Do not wait half a second for peers at start-up: routers are found by endpoint.
+        cfg.insert_json5("scouting/delay", "0")
     cfg.insert_json5("transport/shared_memory/enabled", "false")
     for key_path, value in section.extra.items():
         cfg.insert_json5(key_path, json.dumps(value))

@@ -282,7 +282,7 @@ class Node:
             t=self._wall(),
             version=__version__,
             uptime_s=now - self._started_mono,
-            config=json.loads(self.config.model_dump_json()),
+            config=_redacted(json.loads(self.config.model_dump_json())),
             counters={
                 "frames_sent": self.frames_sent,
                 "late_tx": self.late_tx,
@@ -305,6 +305,17 @@ class Node:
 
     def _reply(self, query: Any) -> None:
         try:
-            query.reply(query.key_expr, self.status().model_dump_json())
+            # Reply on our own key: a wildcard query (*/status) gets one reply per node.
+            query.reply(
+                key(self.config.swarm, self.address, "status"), self.status().model_dump_json()
+            )
         finally:
             query.drop()
+
+
+def _redacted(config: dict[str, Any]) -> dict[str, Any]:
+    """The config for the status reply, without zenoh's extra settings (TLS keys, passwords)."""
+    zenoh = config.get("zenoh")
+    if isinstance(zenoh, dict) and zenoh.get("extra"):
+        zenoh["extra"] = dict.fromkeys(zenoh["extra"], "<redacted>")
+    return config

@@ -125,7 +125,8 @@ class Backend(Protocol):
         ...
 
 
-#: Backend name -> "module:factory". The factory is called as ``factory(config, session=...)``.
+#: Backend name -> "module:factory", called as
+#: ``factory(config_dict, swarm=..., address=..., session=zenoh_session)``.
 REGISTRY = {
     "zenoh": "swarmd.backends.zenoh_medium:ZenohMediumBackend",
     "serial": "swarmd.backends.serial_dw3000:SerialBackend",

@@ -433,10 +433,8 @@ class SwarmRanging:
         smoothed = self._speed.get(peer, speed)
         smoothed += adaptive.smoothing * (speed - smoothed)
         self._speed[peer] = smoothed
-        if smoothed <= 0:  # not moving: the longest period is enough
-            period = adaptive.max_s
-        else:
-            period = adaptive.e0 / (1 - adaptive.e0) * d / smoothed  # noqa: SIM108
+        # Not moving: the longest period is enough.
+        period = adaptive.e0 / (1 - adaptive.e0) * d / smoothed if smoothed > 0 else adaptive.max_s
         table.period = min(max(period, adaptive.min_s), adaptive.max_s)
 
 

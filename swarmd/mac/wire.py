@@ -31,7 +31,7 @@ import struct
 from collections.abc import Iterator
 from functools import cache
 from operator import lt
-from typing import Final, cast, overload
+from typing import Final, overload
 
 from swarmd.mac.message import (
     MAX_ADDRESS,

@@ -351,15 +351,21 @@ def test_queue_small_capacity_and_time_order() -> None:
 # ------------------------------------------------------------------ determinism, memory
 
 
-def _schedule_run(seed: int) -> list[tuple[object, ...]]:
+_ALL_ERRORS = RangingErrorConfig(sigma_m=0.05, nlos_prob=0.2, outlier_prob=0.05)
+
+
+def _schedule_run(
+    seed: int, *, static: bool = False, errors: RangingErrorConfig = _ALL_ERRORS
+) -> list[tuple[object, ...]]:
+    place = Random(99)
+    pos = {i: (place.uniform(0, 12), place.uniform(0, 12), 0.0) for i in range(8)}
     m = Medium(
         PhyConfig(),
         ChannelConfig(per_model="logistic", per_d50_m=8.0, loss_prob=0.1, capture_db=3.0),
-        RangingErrorConfig(sigma_m=0.05, nlos_prob=0.2, outlier_prob=0.05),
+        errors,
         Random(seed),
+        static_positions=pos if static else None,
     )
-    place = Random(99)
-    pos = {i: (place.uniform(0, 12), place.uniform(0, 12), 0.0) for i in range(8)}
     out: list[tuple[object, ...]] = []
     live: list[Transmission] = []
     t = 0.0
@@ -369,7 +375,7 @@ def _schedule_run(seed: int) -> list[tuple[object, ...]]:
             out.extend(_flat(m.complete(tx)))
             live.remove(tx)
         if all(tx.src != k % 8 for tx in live):
-            live.append(m.begin(k % 8, t, 60, pos))
+            live.append(m.begin(k % 8, t, 60, None if static else pos))
     for tx in live:
         out.extend(_flat(m.complete(tx)))
     return out
@@ -385,6 +391,45 @@ def test_same_seed_same_results() -> None:
     assert a != c
     reasons = {r[2] for r in a}
     assert {"collision", "half-duplex", "per", "random-loss", None} <= reasons
+
+
+@pytest.mark.parametrize(
+    "errors", [_ALL_ERRORS, RangingErrorConfig(sigma_m=0.05, antenna_delay_bias_m=-0.156)]
+)
+def test_static_positions_give_identical_results(errors: RangingErrorConfig) -> None:
+    # Per-sender neighbourhoods computed once must not change a single fate or draw.
+    assert _schedule_run(5, static=True, errors=errors) == _schedule_run(5, errors=errors)
+
+
+def test_gaussian_only_errors_draw_exactly_as_sample_m() -> None:
+    # complete() draws Gaussian-only noise itself; it must match sample_m draw for draw.
+    errors = RangingErrorConfig(sigma_m=0.05, antenna_delay_bias_m=-0.156)
+    pos = {i: (0.3 * i, 0.0, 0.0) for i in range(25)}
+    m = Medium(PhyConfig(), ChannelConfig(), errors, Random(3))
+    reference = Random(3)
+    for k in range(40):
+        for rec in m.complete(m.begin(k % 25, k * 1e-3, 50, pos)):
+            assert rec.ok
+            assert rec.apparent_distance_m == rec.distance_m + errors.sample_m(reference)
+
+
+def test_static_positions_are_copied_and_required() -> None:
+    pos = line(0.0, 5.0, 9.0)
+    m = Medium(
+        PhyConfig(), ChannelConfig(), RangingErrorConfig(sigma_m=0.0), Random(0),
+        static_positions=pos,
+    )  # fmt: skip
+    pos[2] = (100.0, 0.0, 0.0)  # too late: the medium keeps its own copy
+    a = m.begin(0, 0.0, 50, None)
+    assert dict(a.distances) == {1: 5.0, 2: 9.0}
+    assert [(r.receiver, r.ok) for r in m.complete(a)] == [(1, True), (2, True)]
+    b = m.begin(1, 1.0, 50, line(0.0, 5.0))  # explicit positions still win
+    assert dict(b.distances) == {0: 5.0}
+    m.complete(b)
+    with pytest.raises(ValueError, match="no position"):
+        m.begin(7, 2.0, 50)
+    with pytest.raises(ValueError, match="positions are required"):
+        medium().begin(0, 0.0, 50)
 
 
 def test_memory_bounded_after_100k_transmissions() -> None:

@@ -1,0 +1,347 @@
+"""The virtual radio medium's own wire format: TX requests to the world, air messages back.
+
+Why binary and why one air message per transmission: the world answers every
+frame that goes on air with a single put on ``swarmd/<swarm>/world/medium/air/<src>``,
+which the router fans out to every node; each node picks its own delivery out of it.
+At 25 nodes × 16 Hz that is 400 messages a second, each a few hundred bytes, so
+the format is fixed-layout little-endian (like the DW3000's own registers), and
+decoded with :mod:`struct` only.
+
+Both messages start with ``u8 version`` (=1) and ``u8 type``. Timestamps are
+40-bit DW3000 ticks (15.65 ps, wrap every 17.2 s), each in the clock of the radio
+it belongs to.
+
+TX request (type 1), node → world, on ``swarmd/<swarm>/world/medium/tx/<node>``
+(the sender's address is the key's last chunk, not repeated in the payload)::
+
+    off  size  field
+    0    1     version = 1
+    1    1     type = 1
+    2    1     flags: bit 0 = delayed TX (at_ts valid); other bits 0
+    3    4     handle (u32), echoed in the air message
+    7    5     at_ts (u40): on-air time in the sender's radio clock; 0 unless delayed
+    12   2     n = frame length (u16), 1..1023
+    14   n     frame bytes
+
+    size: 14 + n bytes
+
+Air message (type 2), world → all nodes, on ``swarmd/<swarm>/world/medium/air/<src>``::
+
+    off  size  field
+    0    1     version = 1
+    1    1     type = 2
+    2    1     src (u8), 1..254, equal to the key's last chunk
+    3    1     status: 0 ok, 1 late, 2 unknown-node, 3 busy, 4 too-long
+    4    4     handle (u32) of the src's request
+    8    5     tx_ts (u40): on-air time in the src's radio clock; 0 unless ok
+    13   4     age_us (u32): µs from the on-air instant to the world publishing this
+    17   2     n = frame length (u16), 0..1023; 0 unless ok
+    19   1     k = number of deliveries, 0..253; 0 unless ok
+    20   n     frame bytes
+    20+n 10·k  deliveries, ascending strictly by addr, src excluded:
+               u8 addr | u40 rx_ts (receiver's clock) | i16 rx_power | i16 fp_power
+               powers in centi-dBm (-92.51 dBm = -9251); -32768 = not available
+
+    size: 20 + n + 10·k bytes (25 nodes, 100-byte frame: 360 bytes)
+
+``age_us`` lets a node estimate its own radio clock: when it gets a delivery
+stamped ``rx_ts`` (or its own ``tx_ts``), its radio read about
+``rx_ts + (age_us + one-way network latency)`` at arrival. Statuses other than
+``ok`` carry no timestamp, frame or deliveries.
+
+Decoding is strict: any malformed input raises :class:`MediumDecodeError` (and
+nothing else) with a stable ``reason`` token from :data:`REASONS`, so a backend
+counts and drops it. Encoding a value the format cannot carry raises a plain
+:class:`ValueError` (a local bug, not a peer's).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Iterable
+from operator import lt
+from typing import Final, NamedTuple
+
+__all__ = [
+    "AIR_HEADER_SIZE",
+    "DELIVERY_SIZE",
+    "MAX_DELIVERIES",
+    "MAX_FRAME",
+    "REASONS",
+    "STATUSES",
+    "TX_HEADER_SIZE",
+    "TYPE_AIR",
+    "TYPE_TX",
+    "VERSION",
+    "AirMessage",
+    "Delivery",
+    "MediumDecodeError",
+    "TxRequest",
+    "air_size",
+    "decode_air",
+    "decode_tx",
+    "encode_air",
+    "encode_tx",
+]
+
+#: Format version in byte 0; a decoder rejects any other value.
+VERSION: Final = 1
+TYPE_TX: Final = 1
+TYPE_AIR: Final = 2
+#: Largest frame: the DW3000 long-frame PSDU bound.
+MAX_FRAME: Final = 1023
+#: Every address but the sender's (1..254).
+MAX_DELIVERIES: Final = 253
+#: Status codes in wire order; index = code.
+STATUSES: Final = ("ok", "late", "unknown-node", "busy", "too-long")
+_STATUS_CODE: Final = {s: i for i, s in enumerate(STATUSES)}
+
+_TX: Final = struct.Struct("<BBBIIBH")  # version, type, flags, handle, at lo32, at hi8, n
+_AIR: Final = struct.Struct("<BBBBIIBIHB")  # ver, type, src, status, handle, ts lo/hi, age, n, k
+_DELIVERY: Final = struct.Struct("<BIBhh")  # addr, rx_ts lo32, rx_ts hi8, rx, fp
+TX_HEADER_SIZE: Final = _TX.size
+AIR_HEADER_SIZE: Final = _AIR.size
+DELIVERY_SIZE: Final = _DELIVERY.size
+assert (TX_HEADER_SIZE, AIR_HEADER_SIZE, DELIVERY_SIZE) == (14, 20, 10)
+
+_FLAG_DELAYED: Final = 0x01
+_TS_MASK: Final = (1 << 40) - 1
+_U32: Final = 0xFFFF_FFFF
+_NO_POWER: Final = -0x8000
+_POWER_MIN: Final = -0x7FFF
+_POWER_MAX: Final = 0x7FFF
+
+#: Every ``MediumDecodeError.reason`` (for pre-registering counters).
+REASONS: Final = frozenset(
+    {
+        "not-bytes",
+        "truncated",
+        "bad-version",
+        "bad-type",
+        "bad-flags",
+        "bad-length",
+        "bad-status",
+        "bad-address",
+        "bad-order",
+        "not-ok-with-data",
+        "trailing-bytes",
+    }
+)
+
+
+class MediumDecodeError(ValueError):
+    """Bytes on a medium key that are not a valid message; ``reason`` is a stable token."""
+
+    reason: str
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+class TxRequest(NamedTuple):
+    """A node asks the world to put ``frame`` on air."""
+
+    handle: int
+    #: Delayed TX time in the sender's radio clock; None = as soon as possible.
+    at_ts: int | None
+    frame: bytes
+
+
+class Delivery(NamedTuple):
+    """One receiver's copy of a transmission."""
+
+    addr: int
+    #: RX timestamp in the receiver's radio clock.
+    rx_ts: int
+    rx_power_dbm: float | None
+    fp_power_dbm: float | None
+
+
+class AirMessage(NamedTuple):
+    """The outcome of one TX request, as every node sees it."""
+
+    src: int
+    handle: int
+    #: One of :data:`STATUSES`.
+    status: str
+    #: On-air time in the src's clock; None unless ``status == "ok"``.
+    tx_ts: int | None
+    #: µs from the on-air instant to the world's publishing the message.
+    age_us: int
+    frame: bytes
+    deliveries: tuple[Delivery, ...]
+
+    def delivery_for(self, addr: int) -> Delivery | None:
+        """The delivery to ``addr``, or None if it did not receive the frame."""
+        for d in self.deliveries:
+            if d.addr == addr:
+                return d
+        return None
+
+
+# --- encode ---------------------------------------------------------------------------------
+
+
+def _check_handle(handle: int) -> None:
+    if not 0 <= handle <= _U32:
+        raise ValueError(f"handle must be a u32, got {handle!r}")
+
+
+def _check_frame(frame: bytes, minimum: int) -> None:
+    if not minimum <= len(frame) <= MAX_FRAME:
+        raise ValueError(f"frame must be {minimum}..{MAX_FRAME} bytes, got {len(frame)}")
+
+
+def _power(dbm: float | None) -> int:
+    """centi-dBm, clamped to the i16 range; None (or NaN) is "not available"."""
+    if dbm is None or dbm != dbm:  # NaN is the only value unequal to itself
+        return _NO_POWER
+    if -327.0 < dbm < 327.0:
+        return round(dbm * 100.0)
+    return _POWER_MIN if dbm < 0 else _POWER_MAX
+
+
+def encode_tx(handle: int, frame: bytes, at_ts: int | None = None) -> bytes:
+    """A TX request (14 + len(frame) bytes)."""
+    _check_handle(handle)
+    _check_frame(frame, 1)
+    if at_ts is None:
+        flags, ts = 0, 0
+    else:
+        if not 0 <= at_ts <= _TS_MASK:
+            raise ValueError(f"at_ts must be a 40-bit value, got {at_ts!r}")
+        flags, ts = _FLAG_DELAYED, at_ts
+    return _TX.pack(VERSION, TYPE_TX, flags, handle, ts & _U32, ts >> 32, len(frame)) + frame
+
+
+def air_size(frame_len: int, deliveries: int) -> int:
+    """Encoded size of an air message."""
+    return AIR_HEADER_SIZE + frame_len + DELIVERY_SIZE * deliveries
+
+
+def encode_air(
+    src: int,
+    handle: int,
+    status: str,
+    tx_ts: int | None = None,
+    frame: bytes = b"",
+    deliveries: Iterable[tuple[int, int, float | None, float | None]] = (),
+    age_us: int = 0,
+) -> bytes:
+    """An air message. Deliveries must be in ascending address order, without ``src``."""
+    if not 1 <= src <= 254:
+        raise ValueError(f"src must be 1..254, got {src!r}")
+    _check_handle(handle)
+    code = _STATUS_CODE.get(status)
+    if code is None:
+        raise ValueError(f"status must be one of {STATUSES}, got {status!r}")
+    age = max(0, min(_U32, int(age_us)))
+    if status != "ok":
+        if tx_ts is not None or frame or any(True for _ in deliveries):
+            raise ValueError(f"a {status!r} air message carries no tx_ts, frame or deliveries")
+        return _AIR.pack(VERSION, TYPE_AIR, src, code, handle, 0, 0, age, 0, 0)
+    if tx_ts is None or not 0 <= tx_ts <= _TS_MASK:
+        raise ValueError(f"tx_ts must be a 40-bit value, got {tx_ts!r}")
+    _check_frame(frame, 1)
+    parts: list[bytes] = []
+    pack = _DELIVERY.pack
+    last = 0
+    for addr, rx_ts, rx_power, fp_power in deliveries:
+        if not last < addr <= 254 or addr == src:
+            raise ValueError(f"delivery addresses must ascend within 1..254 without src: {addr}")
+        if not 0 <= rx_ts <= _TS_MASK:
+            raise ValueError(f"rx_ts must be a 40-bit value, got {rx_ts!r}")
+        last = addr
+        parts.append(pack(addr, rx_ts & _U32, rx_ts >> 32, _power(rx_power), _power(fp_power)))
+    header = _AIR.pack(
+        VERSION, TYPE_AIR, src, code, handle, tx_ts & _U32, tx_ts >> 32, age, len(frame), len(parts)
+    )
+    return b"".join((header, frame, *parts))
+
+
+# --- decode ---------------------------------------------------------------------------------
+
+
+def _as_bytes(data: bytes | bytearray | memoryview) -> bytes:
+    if type(data) is bytes:
+        return data
+    if isinstance(data, bytes | bytearray | memoryview):
+        return bytes(data)
+    raise MediumDecodeError("not-bytes", f"expected bytes, got {type(data).__name__}")
+
+
+def _check_start(data: bytes, header: int, kind: int) -> None:
+    if len(data) >= 1 and data[0] != VERSION:
+        raise MediumDecodeError("bad-version", f"version {data[0]}")
+    if len(data) >= 2 and data[1] != kind:
+        raise MediumDecodeError("bad-type", f"type {data[1]}, expected {kind}")
+    if len(data) < header:
+        raise MediumDecodeError("truncated", f"{len(data)} bytes < {header}-byte header")
+
+
+def decode_tx(data: bytes | bytearray | memoryview) -> TxRequest:
+    """Parse a TX request; raises :class:`MediumDecodeError` (only) on malformed input."""
+    data = _as_bytes(data)
+    _check_start(data, TX_HEADER_SIZE, TYPE_TX)
+    _, _, flags, handle, lo, hi, n = _TX.unpack_from(data)
+    if flags & ~_FLAG_DELAYED:
+        raise MediumDecodeError("bad-flags", f"flags {flags:#04x}")
+    if not flags and (lo or hi):
+        raise MediumDecodeError("bad-flags", "at_ts set without the delayed flag")
+    if not 1 <= n <= MAX_FRAME:
+        raise MediumDecodeError("bad-length", f"frame length {n}")
+    end = TX_HEADER_SIZE + n
+    if len(data) < end:
+        raise MediumDecodeError("truncated", f"{len(data)} bytes for a {n}-byte frame")
+    if len(data) > end:
+        raise MediumDecodeError("trailing-bytes", f"{len(data) - end} bytes after the frame")
+    at_ts = lo | hi << 32 if flags else None
+    return TxRequest(handle, at_ts, data[TX_HEADER_SIZE:end])
+
+
+def _dbm(raw: int) -> float | None:
+    return None if raw == _NO_POWER else raw / 100.0
+
+
+def decode_air(data: bytes | bytearray | memoryview) -> AirMessage:
+    """Parse an air message; raises :class:`MediumDecodeError` (only) on malformed input."""
+    data = _as_bytes(data)
+    _check_start(data, AIR_HEADER_SIZE, TYPE_AIR)
+    _, _, src, code, handle, lo, hi, age, n, k = _AIR.unpack_from(data)
+    if not 1 <= src <= 254:
+        raise MediumDecodeError("bad-address", f"src {src}")
+    if code >= len(STATUSES):
+        raise MediumDecodeError("bad-status", f"status {code}")
+    if n > MAX_FRAME:
+        raise MediumDecodeError("bad-length", f"frame length {n}")
+    if k > MAX_DELIVERIES:
+        raise MediumDecodeError("bad-length", f"{k} deliveries")
+    end = AIR_HEADER_SIZE + n + DELIVERY_SIZE * k
+    if len(data) < end:
+        raise MediumDecodeError("truncated", f"{len(data)} bytes, {end} announced")
+    if len(data) > end:
+        raise MediumDecodeError("trailing-bytes", f"{len(data) - end} bytes after the message")
+    status = STATUSES[code]
+    if code:
+        if lo or hi or n or k:
+            raise MediumDecodeError("not-ok-with-data", f"status {status!r} with data")
+        return AirMessage(src, handle, status, None, age, b"", ())
+    if not n:
+        raise MediumDecodeError("bad-length", "an ok air message with an empty frame")
+    frame_end = AIR_HEADER_SIZE + n
+    deliveries: tuple[Delivery, ...] = ()
+    if k:
+        addrs = data[frame_end:end:DELIVERY_SIZE]
+        if 0 in addrs or 255 in addrs or src in addrs:
+            raise MediumDecodeError("bad-address", "delivery to 0, 255 or the sender")
+        if k > 1 and not all(map(lt, addrs, addrs[1:])):
+            raise MediumDecodeError("bad-order", "deliveries not in ascending address order")
+        deliveries = tuple(
+            [
+                Delivery(a, rlo | rhi << 32, _dbm(rx), _dbm(fp))
+                for a, rlo, rhi, rx, fp in _DELIVERY.iter_unpack(data[frame_end:end])
+            ]
+        )
+    frame = data[AIR_HEADER_SIZE:frame_end]
+    return AirMessage(src, handle, status, lo | hi << 32, age, frame, deliveries)

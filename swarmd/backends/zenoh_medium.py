@@ -1,0 +1,345 @@
+"""The zenoh virtual-medium backend: a node's radio is the ``swarmd world`` process.
+
+``transmit`` puts a TX request on ``swarmd/<swarm>/world/medium/tx/<address>``
+and returns a handle at once. The world answers every transmission with one air
+message on ``.../medium/air/<src>`` (format: :mod:`swarmd.backends.medium_wire`),
+which this backend turns into events:
+
+* our own air message -> :class:`TxDone` (``tx_ts`` in our radio clock, or a
+  status saying why the frame was not sent: "late", "busy", "too-long",
+  "unknown-node"); if none comes within ``tx_timeout_s`` of the expected TX
+  time, ``TxDone(handle, None, "timeout")``;
+* another node's air message with a delivery for us -> :class:`RxFrame`;
+* the world's liveliness token ``swarmd/<swarm>/world/alive`` appearing or going
+  away -> :class:`StateChanged` UP / DOWN (a world restart shows as DOWN then UP).
+  While not UP, ``transmit`` answers ``TxDone(handle, None, "backend-down")`` at
+  once, and going DOWN fails every outstanding request the same way.
+
+The radio clock lives in the world, so :meth:`radio_time` estimates it from the
+stamps we see (our deliveries' ``rx_ts``, our own ``tx_ts``): each air message
+says how long after the on-air instant it was published (``age_us``), so at
+arrival our radio read about ``stamp + age + latency``. The estimate keeps the
+freshest-looking sample of the last two seconds (least network delay), so it is
+good to the jitter of the network, well under 1 ms on a LAN; it is None until
+the first stamp arrives (send one immediate frame first).
+
+Zenoh callbacks only copy the sample and ``call_soon_threadsafe`` it to the loop;
+everything else runs on the loop thread. Malformed medium messages are counted
+in ``health.dropped`` ("malformed:<reason>") and never raise.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections import deque
+from typing import Any, Final
+
+import zenoh
+
+from swarmd.api import world_key
+from swarmd.backends.base import (
+    BackendEvent,
+    BackendHealth,
+    BackendState,
+    LinkQuality,
+    RxFrame,
+    StateChanged,
+    TxDone,
+)
+from swarmd.backends.medium_wire import MediumDecodeError, decode_air, encode_tx
+from swarmd.sim.clock import TICKS_PER_S
+
+__all__ = ["ZenohMediumBackend"]
+
+_TS_WRAP: Final = 1 << 40
+_TS_MASK: Final = _TS_WRAP - 1
+_HALF_WRAP: Final = _TS_WRAP >> 1
+_U32: Final = 0xFFFF_FFFF
+
+#: Options of ``backends.zenoh`` in the node configuration, with their defaults.
+OPTIONS: Final[dict[str, float | int]] = {
+    #: Assumed least one-way latency world -> node, s (added to the clock estimate).
+    "latency_s": 0.0002,
+    #: A TxDone that has not come this long after the expected TX time is a "timeout", s.
+    "tx_timeout_s": 1.0,
+    #: Event queue length beyond which the oldest event is dropped ("queue-overflow").
+    "max_queue": 10_000,
+}
+
+#: Samples older than this do not take part in the clock estimate, s.
+_CLOCK_WINDOW_S: Final = 2.0
+#: A sample this far (ticks) from the current estimate means the clock jumped: start over.
+_CLOCK_JUMP_TICKS: Final = int(0.005 * TICKS_PER_S)
+_SWEEP_S: Final = 0.25
+
+
+def medium_publisher_options() -> dict[str, Any]:
+    """How TX requests and air messages are published (the world uses the same)."""
+    return dict(MEDIUM_PUBLISHER)
+
+
+#: Highest data priority, and batched (not ``express``): zenoh's TX queue holds 2 batches
+#: per priority, so with express (one message per batch) a CPU-starved process drops the
+#: third pending message after 1 ms; batched, thousands fit. Measured on loopback: same
+#: latency either way, and no losses under full CPU load only when batched.
+MEDIUM_PUBLISHER: Final[dict[str, Any]] = {
+    "encoding": zenoh.Encoding.ZENOH_BYTES,
+    "priority": zenoh.Priority.REAL_TIME,
+}
+
+
+def _signed(delta: int) -> int:
+    """A 40-bit difference as a signed number of ticks."""
+    return ((delta + _HALF_WRAP) & _TS_MASK) - _HALF_WRAP
+
+
+def _options(config: dict[str, Any]) -> dict[str, float | int]:
+    out = dict(OPTIONS)
+    for name, value in config.items():
+        if name not in OPTIONS:
+            raise ValueError(
+                f"backends.zenoh: unknown option {name!r}; known: {', '.join(sorted(OPTIONS))}"
+            )
+        if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+            raise ValueError(f"backends.zenoh.{name}: expected a number >= 0, got {value!r}")
+        out[name] = value
+    max_queue = out["max_queue"]
+    if int(max_queue) != max_queue or max_queue < 1:
+        raise ValueError(f"backends.zenoh.max_queue: expected an integer >= 1, got {max_queue!r}")
+    if not out["tx_timeout_s"] > 0:
+        raise ValueError("backends.zenoh.tx_timeout_s: must be > 0")
+    return out
+
+
+class _ClockEstimate:
+    """Our radio clock from (stamp, monotonic time the radio read it) pairs."""
+
+    __slots__ = ("_samples",)
+
+    def __init__(self) -> None:
+        #: (ticks, monotonic time at which the radio read ``ticks``), oldest first.
+        self._samples: deque[tuple[int, float]] = deque(maxlen=64)
+
+    def add(self, ticks: int, at: float) -> None:
+        samples = self._samples
+        if samples:
+            last_ticks, last_at = samples[-1]
+            predicted = last_ticks + round((at - last_at) * TICKS_PER_S)
+            if abs(_signed(ticks - predicted)) > _CLOCK_JUMP_TICKS:
+                samples.clear()  # a different world, or a clock that jumped
+        samples.append((ticks, at))
+
+    def read(self, now: float) -> int | None:
+        samples = self._samples
+        while samples and samples[0][1] < now - _CLOCK_WINDOW_S and len(samples) > 1:
+            samples.popleft()
+        if not samples:
+            return None
+        ref_ticks, ref_at = samples[-1]
+        best = ref_ticks + round((now - ref_at) * TICKS_PER_S)
+        lead = 0
+        for ticks, at in samples:
+            # A sample that predicts a later reading saw less network delay.
+            d = _signed(ticks + round((now - at) * TICKS_PER_S) - best)
+            if d > lead:
+                lead = d
+        return (best + lead) & _TS_MASK
+
+
+class ZenohMediumBackend:
+    """A node's radio on the zenoh virtual medium (see the module docstring)."""
+
+    name = "zenoh"
+
+    def __init__(self, config: dict[str, Any], *, swarm: str, address: int, session: Any) -> None:
+        if not 1 <= address <= 254:
+            raise ValueError(f"address must be 1..254, got {address!r}")
+        opts = _options(config)
+        self.swarm = swarm
+        self.address = address
+        self.session = session
+        self.events: asyncio.Queue[BackendEvent] = asyncio.Queue()
+        self.health = BackendHealth()
+        self._latency_s = float(opts["latency_s"])
+        self._tx_timeout_s = float(opts["tx_timeout_s"])
+        self._max_queue = int(opts["max_queue"])
+        self._own_key = str(address)
+        self._tx_key = world_key(swarm, f"medium/tx/{address}")
+        self._air_prefix = world_key(swarm, "medium/air/")
+        self._next_handle = 1
+        #: Outstanding handles -> monotonic deadline for their TxDone.
+        self._pending: dict[int, float] = {}
+        self._clock = _ClockEstimate()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._pub: Any = None
+        self._entities: list[Any] = []
+        self._sweep: asyncio.TimerHandle | None = None
+        self._started = False
+        self._closed = False
+
+    # ---------------------------------------------------------------- lifecycle
+
+    async def start(self) -> None:
+        """Subscribe to the air and to the world's liveliness; UP comes when the world is seen."""
+        if self._started:
+            raise RuntimeError("backend already started")
+        self._started = True
+        loop = self._loop = asyncio.get_running_loop()
+        call = loop.call_soon_threadsafe
+        on_air = self._on_air
+        on_world = self._on_world
+        clock = time.monotonic
+
+        def air_cb(sample: zenoh.Sample) -> None:
+            call(on_air, str(sample.key_expr), sample.payload.to_bytes(), clock())
+
+        def world_cb(sample: zenoh.Sample) -> None:
+            call(on_world, sample.kind == zenoh.SampleKind.PUT)
+
+        session = self.session
+        self._pub = session.declare_publisher(self._tx_key, **medium_publisher_options())
+        self._entities = [
+            self._pub,
+            session.declare_subscriber(self._air_prefix + "*", air_cb),
+            session.liveliness().declare_subscriber(
+                world_key(self.swarm, "alive"), world_cb, history=True
+            ),
+        ]
+
+    async def close(self) -> None:
+        """Undeclare everything (the session is the runtime's). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._sweep is not None:
+            self._sweep.cancel()
+            self._sweep = None
+        entities, self._entities = self._entities, []
+        self._pub = None
+        if entities:
+            await asyncio.to_thread(_undeclare, entities)
+        self.health.state = BackendState.DOWN
+        self.health.detail = "closed"
+
+    # ---------------------------------------------------------------- radio
+
+    def transmit(self, frame: bytes, at_ts: int | None = None) -> int:
+        """Ask the world to send ``frame`` (now, or when our clock reads ``at_ts``); a handle."""
+        if self._loop is None or self._closed:
+            raise RuntimeError("backend not started or closed")
+        handle = self._next_handle
+        payload = encode_tx(handle, frame, at_ts)  # ValueError on a frame the medium cannot carry
+        self._next_handle = handle % _U32 + 1
+        health = self.health
+        health.tx_requested += 1
+        if health.state is not BackendState.UP:
+            self._fail(handle, "backend-down")
+            return handle
+        now = time.monotonic()
+        ahead = 0.0
+        if at_ts is not None:
+            radio_now = self._clock.read(now)
+            ahead = 8.6 if radio_now is None else max(0.0, _signed(at_ts - radio_now) / TICKS_PER_S)
+        try:
+            self._pub.put(payload)
+        except zenoh.ZError as exc:
+            health.detail = f"put failed: {exc}"
+            self._fail(handle, "backend-down")
+            return handle
+        self._pending[handle] = now + ahead + self._tx_timeout_s
+        if self._sweep is None:
+            self._sweep = self._loop.call_later(_SWEEP_S, self._sweep_pending)
+        return handle
+
+    def radio_time(self) -> int | None:
+        """Our radio's clock now, estimated from the stamps seen (None before the first)."""
+        return self._clock.read(time.monotonic())
+
+    # ---------------------------------------------------------------- internals
+
+    def _emit(self, event: BackendEvent) -> None:
+        events = self.events
+        events.put_nowait(event)
+        if events.qsize() > self._max_queue:
+            events.get_nowait()
+            self.health.drop("queue-overflow")
+
+    def _fail(self, handle: int, status: str) -> None:
+        failed = self.health.tx_failed
+        failed[status] = failed.get(status, 0) + 1
+        self._emit(TxDone(handle, None, status))
+
+    def _on_world(self, alive: bool) -> None:
+        """The world's token appeared (UP) or went away (DOWN)."""
+        if self._closed:
+            return
+        health = self.health
+        if alive:
+            if health.state is BackendState.UP:
+                return
+            if health.state is BackendState.DOWN:
+                health.reconnects += 1
+            health.state = BackendState.UP
+            health.detail = ""
+            self._emit(StateChanged(BackendState.UP, "world alive"))
+        else:
+            if health.state is BackendState.DOWN:
+                return
+            health.state = BackendState.DOWN
+            health.detail = "world gone"
+            self._emit(StateChanged(BackendState.DOWN, "world gone"))
+            pending, self._pending = self._pending, {}
+            for handle in pending:
+                self._fail(handle, "backend-down")
+
+    def _on_air(self, key_expr: str, payload: bytes, arrival: float) -> None:
+        """One air message: our TxDone, an RxFrame for us, or nothing of ours."""
+        if self._closed:
+            return
+        health = self.health
+        try:
+            msg = decode_air(payload)
+        except MediumDecodeError as exc:
+            health.drop(f"malformed:{exc.reason}")
+            return
+        if key_expr[len(self._air_prefix) :] != str(msg.src):
+            health.drop("src-mismatch")
+            return
+        if msg.src == self.address:
+            if self._pending.pop(msg.handle, None) is None:
+                health.drop("unknown-handle")  # timed out, or another node with our address
+                return
+            if msg.tx_ts is None:
+                self._fail(msg.handle, msg.status)
+                return
+            health.tx_done += 1
+            self._clock.add(msg.tx_ts, arrival - msg.age_us * 1e-6 - self._latency_s)
+            self._emit(TxDone(msg.handle, msg.tx_ts, "ok"))
+            return
+        for d in msg.deliveries:
+            if d.addr == self.address:
+                health.rx_frames += 1
+                self._clock.add(d.rx_ts, arrival - msg.age_us * 1e-6 - self._latency_s)
+                self._emit(RxFrame(msg.frame, d.rx_ts, LinkQuality(d.rx_power_dbm, d.fp_power_dbm)))
+                return
+
+    def _sweep_pending(self) -> None:
+        """Time out requests the world never answered (a lost message, a dying world)."""
+        self._sweep = None
+        if self._closed or self._loop is None:
+            return
+        now = time.monotonic()
+        expired = [h for h, deadline in self._pending.items() if deadline <= now]
+        for handle in expired:
+            del self._pending[handle]
+            self._fail(handle, "timeout")
+        if self._pending:
+            self._sweep = self._loop.call_later(_SWEEP_S, self._sweep_pending)
+
+
+def _undeclare(entities: list[Any]) -> None:
+    for entity in entities:
+        with contextlib.suppress(Exception):
+            entity.undeclare()

@@ -1,0 +1,619 @@
+"""The ``swarmd world`` process: the radio channel and the physical world of a virtual swarm.
+
+Every ``swarmd run`` node with the zenoh backend sends its frames to the world
+(``swarmd/<swarm>/world/medium/tx/<node>``); the world runs the very
+:class:`swarmd.sim.medium.Medium` the simulator uses, in real time, and answers
+each transmission with one air message (``.../medium/air/<src>``, format in
+:mod:`swarmd.backends.medium_wire`) that tells the sender its TX timestamp and
+every receiver its RX timestamp and link quality. It also publishes ground truth
+(``swarmd/<swarm>/world/truth``) so dashboards and tests can score the ranging.
+
+Time. True time is the monotonic clock (the asyncio loop's). An immediate TX goes
+on air ``tx_latency_s`` after its request arrives (stamped in the zenoh callback,
+so requests queued behind a busy loop keep their spacing); a delayed TX at the instant the
+sender's :class:`~swarmd.sim.clock.NodeClock` reads ``at_ts`` (and its
+``tx_ts`` is then exactly ``at_ts``). A request whose on-air instant is already
+more than ``late_tolerance_s`` in the past is answered "late" and not sent.
+
+Why frames wait ``late_tolerance_s`` past their start before entering the
+medium: :meth:`Medium.begin` needs nondecreasing starts, and
+:meth:`Medium.complete` needs every frame that starts before the end to be
+begun. Beginning a frame ``late_tolerance_s`` after its start and completing it
+``late_tolerance_s`` after its end satisfies both, because every request the
+world still accepts starts at or after ``now - late_tolerance_s`` (an immediate
+one is pushed there if the loop fell behind; a delayed one is "late"). So an air
+message is published about ``tx_latency_s + airtime + late_tolerance_s``
+(≈3.3 ms by default) after an immediate request.
+
+Who is in the world. A node joins when its liveliness token
+``swarmd/<swarm>/<node>/alive`` appears (or when it first transmits, unless
+``require_token``) and leaves when the token goes away; only joined nodes
+receive. Each node has a clock with a random offset and drift drawn from the
+seed and its address alone (so it is the same in every run and across world
+restarts: clocks are anchored to the monotonic clock, not to the world's start),
+and a position from the mobility model (addresses 1..``nodes``) or a fixed
+random spot in ``mobility.box_m`` (other addresses).
+
+What the world does not model: the receiving node's ISR queue and processing
+time (:class:`~swarmd.sim.medium.ReceiveQueue`). On a real radio those belong
+to the node, and a ``swarmd run`` node really processes frames as they arrive,
+so the world delivers every frame it decides was received.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import heapq
+import logging
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from random import Random
+from typing import Any, Final, TypeVar
+
+import zenoh
+
+from swarmd.api import TruthPayload, key, world_key
+from swarmd.backends.medium_wire import (
+    MAX_FRAME,
+    MediumDecodeError,
+    decode_tx,
+    encode_air,
+)
+from swarmd.backends.zenoh_medium import medium_publisher_options
+from swarmd.config import WorldConfig, zenoh_config
+from swarmd.mac.dstwr import SPEED_OF_LIGHT, TS_MASK
+from swarmd.sim.clock import NodeClock
+from swarmd.sim.medium import LOSS_REASONS, Medium, Transmission
+from swarmd.sim.mobility import Mobility, Static, Vec3
+
+__all__ = ["World", "run_world"]
+
+log = logging.getLogger("swarmd.world")
+
+#: Default slack for a delayed TX whose instant has just passed (network jitter), s.
+LATE_TOLERANCE_S: Final = 0.001
+
+#: The world's counters (``World.stats``), besides losses and malformed requests.
+_COUNTERS: Final = (
+    "requests",  # TX requests received, well-formed or not
+    "transmitted",  # frames that went on air
+    "late",  # delayed TX whose instant had passed
+    "busy",  # the sender's radio was still sending an earlier frame
+    "too-long",  # frame + MAC overhead over 1023 bytes
+    "unknown-node",  # sender without a token, with require_token
+    "deliveries",  # receptions published
+    "air_published",
+    "publish_errors",
+    "joined",
+    "left",
+    "truth_published",
+)
+
+_BEGIN: Final = 0
+_COMPLETE: Final = 1
+
+_T = TypeVar("_T")
+
+
+class _Pending:
+    """One accepted TX request on its way through the medium."""
+
+    __slots__ = ("at_ts", "end", "frame", "handle", "src", "start", "tx")
+
+    def __init__(
+        self, src: int, handle: int, at_ts: int | None, frame: bytes, start: float, end: float
+    ) -> None:
+        self.src = src
+        self.handle = handle
+        self.at_ts = at_ts
+        self.frame = frame
+        self.start = start
+        self.end = end
+        self.tx: Transmission | None = None
+
+
+class World:
+    """The real-time virtual medium and world of one swarm (asyncio; one per swarm).
+
+    ``start()`` opens the zenoh session and serves until ``close()``. All state is
+    touched on the loop thread only; zenoh callbacks just hand samples over.
+    """
+
+    def __init__(
+        self,
+        config: WorldConfig,
+        *,
+        base_dir: Path | None = None,
+        late_tolerance_s: float = LATE_TOLERANCE_S,
+        require_token: bool = False,
+    ) -> None:
+        if not (math.isfinite(late_tolerance_s) and late_tolerance_s >= 0):
+            raise ValueError(f"late_tolerance_s must be finite and >= 0, got {late_tolerance_s!r}")
+        self.config = config
+        self.late_tolerance_s = late_tolerance_s
+        #: Answer "unknown-node" to nodes that transmit without a liveliness token.
+        self.require_token = require_token
+        master = Random(config.seed)
+        mobility_rng = Random(master.getrandbits(64))
+        medium_rng = Random(master.getrandbits(64))
+        self.mobility: Mobility = config.mobility.build(config.nodes, mobility_rng, base_dir)
+        self._mobility_addrs = frozenset(self.mobility.addresses)
+        self._static = isinstance(self.mobility, Static)
+        medium = config.medium
+        self.medium = Medium(
+            medium.phy_config(), medium.channel_config(), medium.error_config(), medium_rng
+        )
+        self._channel = self.medium.channel
+        self._mac_overhead = medium.phy.mac_overhead_bytes
+        self._airtime: dict[int, float] = {}
+        self._clocks: dict[int, NodeClock] = {}
+        self._places: dict[int, Vec3] = {}
+        self._members: set[int] = set()
+        self._static_positions: dict[int, Vec3] | None = None
+        #: Accepted frames not yet completed, per sender (a radio sends one at a time).
+        self._scheduled: dict[int, list[_Pending]] = {}
+        self._heap: list[tuple[float, int, int, _Pending]] = []
+        self._order = 0
+        self._timer: asyncio.TimerHandle | None = None
+        self._timer_due = math.inf
+        self._last_begun = -math.inf
+        self._counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
+        self._losses: dict[str, int] = dict.fromkeys(LOSS_REASONS, 0)
+        self._malformed: dict[str, int] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._t0 = 0.0
+        self._session: Any = None
+        self._entities: list[Any] = []
+        self._air_pubs: dict[int, Any] = {}
+        self._truth_pub: Any = None
+        self._truth_task: asyncio.Task[None] | None = None
+        self._tx_prefix = world_key(config.swarm, "medium/tx/")
+        self._closed = False
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def start(self) -> None:
+        """Open the session, subscribe, announce ``world/alive`` and start publishing truth."""
+        if self._session is not None:
+            raise RuntimeError("world already started")
+        loop = self._loop = asyncio.get_running_loop()
+        self._t0 = time.monotonic()
+        self._session = await _in_daemon_thread(zenoh.open, zenoh_config(self.config.zenoh))
+        swarm = self.config.swarm
+        call = loop.call_soon_threadsafe
+        on_tx = self._on_tx_sample
+        on_alive = self._on_alive_sample
+
+        monotonic = time.monotonic
+
+        def tx_cb(sample: zenoh.Sample) -> None:
+            # Stamped here, not on the loop: requests queued behind a busy loop
+            # must not all get the same on-air time (and so collide).
+            call(on_tx, str(sample.key_expr), sample.payload.to_bytes(), monotonic())
+
+        def alive_cb(sample: zenoh.Sample) -> None:
+            call(on_alive, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        session = self._session
+        self._truth_pub = session.declare_publisher(
+            world_key(swarm, "truth"), encoding=zenoh.Encoding.APPLICATION_JSON
+        )
+        self._entities.append(self._truth_pub)
+        self._entities.append(session.declare_subscriber(self._tx_prefix + "*", tx_cb))
+        liveliness = session.liveliness()
+        self._entities.append(
+            liveliness.declare_subscriber(key(swarm, "*", "alive"), alive_cb, history=True)
+        )
+        # Last: a node that sees the world alive can be heard at once.
+        self._entities.append(liveliness.declare_token(world_key(swarm, "alive")))
+        self._truth_task = loop.create_task(self._truth_loop(), name="swarmd-world-truth")
+        log.info(
+            "world up: swarm %r, %d mobility nodes, seed %d",
+            swarm,
+            len(self._mobility_addrs),
+            self.config.seed,
+        )
+
+    async def close(self) -> None:
+        """Stop serving: undeclare everything (token first), then close the session. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self._truth_task is not None:
+            self._truth_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._truth_task
+        session, self._session = self._session, None
+        entities = [*reversed(self._entities), *self._air_pubs.values()]
+        self._entities.clear()
+        self._air_pubs.clear()
+        self._truth_pub = None
+        if session is not None:
+            await asyncio.to_thread(_undeclare_and_close, session, entities)
+        dropped = len(self._heap)
+        self._heap.clear()
+        if dropped:
+            log.info("world closed with %d frames not yet on air", dropped)
+
+    # ---------------------------------------------------------------- queries
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        """Counters (a copy): requests and their fates, deliveries, losses by reason, members."""
+        out: dict[str, Any] = dict(self._counters)
+        out["losses"] = dict(self._losses)
+        out["malformed"] = dict(self._malformed)
+        out["members"] = sorted(self._members)
+        out["medium"] = self.medium.stats
+        return out
+
+    @property
+    def members(self) -> tuple[int, ...]:
+        """Nodes currently in the world (they receive), ascending."""
+        return tuple(sorted(self._members))
+
+    def now(self) -> float:
+        """True time, s since the world started (``time.monotonic``, as the asyncio loop's)."""
+        assert self._loop is not None, "world not started"
+        return time.monotonic() - self._t0
+
+    def clock(self, addr: int) -> NodeClock:
+        """The radio clock of node ``addr`` on the world's time axis (:meth:`now`).
+
+        Its offset and drift come from the seed and the address alone, and it reads
+        what it would read on the host's monotonic axis, so a node's radio clock runs
+        on across a restart of the world on the same host. (Times stay relative to
+        the start for precision: ``1e6 s + 10 ns`` loses ~7 ticks in a float.)
+        """
+        clock = self._clocks.get(addr)
+        if clock is None:
+            assert self._loop is not None, "world not started"
+            rng = Random(f"swarmd-clock:{self.config.seed}:{addr}")
+            base = NodeClock.random(rng, self.config.clocks.max_drift_ppm)
+            clock = NodeClock(offset_ticks=base.ticks_at(self._t0), drift_ppm=base.drift_ppm)
+            self._clocks[addr] = clock
+        return clock
+
+    def radio_time(self, addr: int, true_time: float | None = None) -> int:
+        """What node ``addr``'s radio clock reads at ``true_time`` (default: now)."""
+        return self.clock(addr).ticks_at(self.now() if true_time is None else true_time)
+
+    def position(self, addr: int, true_time: float | None = None) -> Vec3:
+        """Where node ``addr`` is at ``true_time`` (default: now)."""
+        t = self.now() if true_time is None else true_time
+        if addr in self._mobility_addrs:
+            return self.mobility.position(addr, max(0.0, t))
+        place = self._places.get(addr)
+        if place is None:
+            rng = Random(f"swarmd-place:{self.config.seed}:{addr}")
+            box = self.config.mobility.box_m
+            place = (rng.uniform(0, box[0]), rng.uniform(0, box[1]), rng.uniform(0, box[2]))
+            self._places[addr] = place
+        return place
+
+    def truth(self, true_time: float | None = None) -> dict[str, tuple[float, float, float]]:
+        """Positions of every mobility node and every member, keyed by decimal address."""
+        t = self.now() if true_time is None else true_time
+        addrs = sorted(self._mobility_addrs | self._members)
+        return {str(a): self.position(a, t) for a in addrs}
+
+    # ---------------------------------------------------------------- membership
+
+    def _on_alive_sample(self, key_expr: str, alive: bool) -> None:
+        """A node's liveliness token appeared or went away."""
+        if self._closed:
+            return
+        parts = key_expr.split("/")
+        addr = _parse_address(parts[2]) if len(parts) == 4 else None
+        if addr is None:
+            return  # the world's own token, or not a node
+        if alive:
+            self._join(addr)
+        elif addr in self._members:
+            self._members.discard(addr)
+            self._static_positions = None
+            self._counters["left"] += 1
+            log.info("node %d left", addr)
+
+    def _join(self, addr: int) -> None:
+        if addr not in self._members:
+            self._members.add(addr)
+            self._static_positions = None
+            self._counters["joined"] += 1
+            self.clock(addr)
+            log.info("node %d joined", addr)
+
+    def _positions(self, t: float) -> dict[int, Vec3]:
+        """Where every member is at true time ``t`` (cached while nobody moves)."""
+        if self._static:
+            cached = self._static_positions
+            if cached is None:
+                cached = self._static_positions = {a: self.position(a, t) for a in self._members}
+            return cached
+        return {a: self.position(a, t) for a in self._members}
+
+    # ---------------------------------------------------------------- TX requests
+
+    def _on_tx_sample(self, key_expr: str, payload: bytes, arrival: float) -> None:
+        """A TX request: validate, place it in time, and queue it for the medium."""
+        if self._closed:
+            return
+        counters = self._counters
+        counters["requests"] += 1
+        addr = None
+        if key_expr.startswith(self._tx_prefix):
+            addr = _parse_address(key_expr[len(self._tx_prefix) :])
+        if addr is None:
+            self._malformed_count("bad-key")
+            return
+        try:
+            req = decode_tx(payload)
+        except MediumDecodeError as exc:
+            self._malformed_count(exc.reason)
+            return
+        if addr not in self._members:
+            if self.require_token:
+                self._refuse(addr, req.handle, "unknown-node")
+                return
+            self._join(addr)
+        psdu = len(req.frame) + self._mac_overhead
+        if psdu > MAX_FRAME:
+            self._refuse(addr, req.handle, "too-long")
+            return
+        # The node is judged by when its request arrived; the medium's contract by now:
+        # nothing may start before a frame already begun or completed (see the module doc).
+        arrived = arrival - self._t0
+        floor = max(self.now() - self.late_tolerance_s, self._last_begun)
+        if req.at_ts is None:
+            start = max(arrived + self.config.tx_latency_s, floor)
+        else:
+            start = self.clock(addr).true_time_of(req.at_ts, near_true_time=arrived)
+            if start < arrived - self.late_tolerance_s or start < floor:
+                self._refuse(addr, req.handle, "late")
+                return
+        airtime = self._airtime.get(psdu)
+        if airtime is None:
+            airtime = self._airtime[psdu] = self.medium.phy.airtime_s(psdu)
+        end = start + airtime
+        queue = self._scheduled.setdefault(addr, [])
+        for other in queue:
+            if start < other.end and other.start < end:
+                self._refuse(addr, req.handle, "busy")
+                return
+        pending = _Pending(addr, req.handle, req.at_ts, req.frame, start, end)
+        queue.append(pending)
+        self._push(start + self.late_tolerance_s, _BEGIN, pending)
+
+    def _refuse(self, src: int, handle: int, status: str) -> None:
+        self._counters[status] += 1
+        self._publish(src, encode_air(src, handle, status))
+
+    def _malformed_count(self, reason: str) -> None:
+        self._malformed[reason] = self._malformed.get(reason, 0) + 1
+
+    # ---------------------------------------------------------------- the medium
+
+    def _push(self, due: float, kind: int, pending: _Pending) -> None:
+        self._order += 1
+        heapq.heappush(self._heap, (due, kind, self._order, pending))
+        if due < self._timer_due:
+            self._arm(due)
+
+    def _arm(self, due: float) -> None:
+        """One timer for the earliest medium step (``due`` on the world's time axis)."""
+        assert self._loop is not None
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer_due = due
+        self._timer = self._loop.call_later(due - self.now(), self._run_due)
+
+    def _run_due(self) -> None:
+        """Begin and complete every frame whose time has come, in time order."""
+        self._timer = None
+        self._timer_due = math.inf
+        if self._closed:
+            return
+        heap = self._heap
+        now = self.now() + 1e-6  # asyncio may fire a hair early
+        while heap and heap[0][0] <= now:
+            _, kind, _, pending = heapq.heappop(heap)
+            try:
+                if kind == _BEGIN:
+                    self._begin(pending)
+                else:
+                    self._complete(pending)
+            except Exception:  # a bug must not stop the medium for everyone
+                log.exception("medium step failed for node %d", pending.src)
+                self._drop_scheduled(pending)
+                if kind == _BEGIN:  # never on air: the sender still gets its answer
+                    self._refuse(pending.src, pending.handle, "busy")
+        if heap:
+            self._arm(heap[0][0])
+
+    def _begin(self, pending: _Pending) -> None:
+        positions = self._positions(pending.start)
+        if pending.src not in positions:  # it left after asking: still on air, from its spot
+            positions = {**positions, pending.src: self.position(pending.src, pending.start)}
+        psdu = len(pending.frame) + self._mac_overhead
+        tx = self.medium.begin(pending.src, pending.start, psdu, positions)
+        self._last_begun = pending.start
+        pending.tx = tx
+        self._push(tx.end + self.late_tolerance_s, _COMPLETE, pending)
+
+    def _complete(self, pending: _Pending) -> None:
+        tx = pending.tx
+        assert tx is not None
+        receptions = self.medium.complete(tx)
+        self._drop_scheduled(pending)
+        start = tx.start
+        src = pending.src
+        tx_ts = pending.at_ts
+        if tx_ts is None:
+            tx_ts = self.clock(src).ticks_at(start)
+        members = self._members
+        clocks = self._clocks
+        rx_power = self._channel.rx_power_dbm
+        losses = self._losses
+        deliveries: list[tuple[int, int, float | None, float | None]] = []
+        for rec in receptions:
+            if not rec.ok:
+                assert rec.reason is not None
+                losses[rec.reason] += 1
+            elif rec.receiver in members:
+                r = rec.receiver
+                rx_ts = clocks[r].ticks_at(start + rec.apparent_distance_m / SPEED_OF_LIGHT)
+                # A single-path channel: all the power arrives in the first path.
+                power = rx_power(rec.distance_m)
+                deliveries.append((r, rx_ts & TS_MASK, power, power))
+        counters = self._counters
+        counters["transmitted"] += 1
+        counters["deliveries"] += len(deliveries)
+        age_us = round((self.now() - start) * 1e6)
+        self._publish(
+            src, encode_air(src, pending.handle, "ok", tx_ts, pending.frame, deliveries, age_us)
+        )
+
+    def _drop_scheduled(self, pending: _Pending) -> None:
+        queue = self._scheduled.get(pending.src)
+        if queue is not None and pending in queue:
+            queue.remove(pending)
+
+    def _publish(self, src: int, payload: bytes) -> None:
+        pub = self._air_pubs.get(src)
+        if pub is None:
+            if self._session is None:
+                return
+            pub = self._air_pubs[src] = self._session.declare_publisher(
+                world_key(self.config.swarm, f"medium/air/{src}"), **medium_publisher_options()
+            )
+        try:
+            pub.put(payload)
+        except zenoh.ZError:
+            self._counters["publish_errors"] += 1
+            return
+        self._counters["air_published"] += 1
+
+    # ---------------------------------------------------------------- ground truth
+
+    async def _truth_loop(self) -> None:
+        """Publish ``world/truth`` at ``truth_hz`` on a drift-free schedule."""
+        loop = asyncio.get_running_loop()
+        period = 1.0 / self.config.truth_hz
+        due = loop.time()
+        while True:
+            self._publish_truth()
+            due += period
+            delay = due - loop.time()
+            if delay < -period:  # fell behind (a stalled loop): skip, do not burst
+                due = loop.time()
+                delay = 0.0
+            await asyncio.sleep(max(0.0, delay))
+
+    def _publish_truth(self) -> None:
+        pub = self._truth_pub
+        if pub is None:
+            return
+        payload = TruthPayload(t=time.time(), positions=self.truth())
+        try:
+            pub.put(payload.model_dump_json())
+        except zenoh.ZError:
+            self._counters["publish_errors"] += 1
+            return
+        self._counters["truth_published"] += 1
+
+
+def _parse_address(chunk: str) -> int | None:
+    """A node address 1..254 in canonical decimal, else None."""
+    if not chunk.isdigit() or (chunk[0] == "0") or len(chunk) > 3:
+        return None
+    addr = int(chunk)
+    return addr if 1 <= addr <= 254 else None
+
+
+def _undeclare_and_close(session: Any, entities: list[Any]) -> None:
+    """Undeclare (zenoh wants it before close), then close; runs off the loop thread."""
+    for entity in entities:
+        with contextlib.suppress(Exception):
+            entity.undeclare()
+    with contextlib.suppress(Exception):
+        session.close()
+
+
+def _in_daemon_thread(fn: Callable[..., _T], *args: Any) -> asyncio.Future[_T]:
+    """Run a blocking call (``zenoh.open`` may wait forever for a router) in a daemon thread.
+
+    Unlike ``asyncio.to_thread``, a call still blocked at exit does not hold up the
+    interpreter's shutdown (``asyncio.run`` joins the default executor's threads).
+    """
+    loop = asyncio.get_running_loop()
+    fut: asyncio.Future[_T] = loop.create_future()
+
+    def settle(ok: bool, value: Any) -> None:
+        if fut.cancelled():
+            if ok and hasattr(value, "close"):  # nobody will use the session: close it
+                threading.Thread(target=value.close, daemon=True).start()
+            return
+        if ok:
+            fut.set_result(value)
+        else:
+            fut.set_exception(value)
+
+    def run() -> None:
+        try:
+            result: Any = fn(*args)
+            ok = True
+        except BaseException as exc:  # handed to the awaiting task, re-raised there
+            result, ok = exc, False
+        with contextlib.suppress(RuntimeError):  # the loop is gone
+            loop.call_soon_threadsafe(settle, ok, result)
+
+    threading.Thread(target=run, name="swarmd-zenoh-open", daemon=True).start()
+    return fut
+
+
+async def run_world(config: WorldConfig, *, stop: asyncio.Event | None = None) -> int:
+    """Serve a world until ``stop`` is set (or SIGINT/SIGTERM without one); the exit code.
+
+    0 after a clean shutdown; 1 if the world could not start (no session); 2 if the
+    configuration cannot be built (e.g. a missing trajectory file). Errors are logged.
+    """
+    try:
+        world = World(config)
+    except (ValueError, OSError) as exc:
+        log.error("world configuration: %s", exc)
+        return 2
+    loop = asyncio.get_running_loop()
+    signals: list[signal.Signals] = []
+    if stop is None:
+        stop = asyncio.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, stop.set)
+            except (NotImplementedError, RuntimeError, ValueError):
+                continue  # not the main thread, or no signals on this platform
+            signals.append(sig)
+    starting = asyncio.ensure_future(world.start())
+    stopping = asyncio.ensure_future(stop.wait())
+    try:
+        done, _ = await asyncio.wait({starting, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        if starting in done:
+            error = starting.exception()
+            if error is not None:
+                log.error("world could not start: %s", error)
+                return 1
+            await stopping
+        return 0
+    finally:
+        for task in (starting, stopping):
+            task.cancel()
+        await world.close()
+        for sig in signals:
+            loop.remove_signal_handler(sig)

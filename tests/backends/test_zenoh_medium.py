@@ -1,0 +1,324 @@
+"""The zenoh medium backend against a real world on loopback (and a fake session for edge cases)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from typing import Any
+
+import pytest
+
+from swarmd.api import world_key
+from swarmd.backends.base import (
+    BackendState,
+    RxFrame,
+    StateChanged,
+    TxDone,
+    load_backend,
+)
+from swarmd.backends.medium_wire import encode_air
+from swarmd.backends.zenoh_medium import ZenohMediumBackend
+from swarmd.mac import wire
+from swarmd.mac.dstwr import SPEED_OF_LIGHT, TS_MASK
+from swarmd.mac.events import DistanceMeasured
+from swarmd.mac.ranging import SwarmRanging
+from swarmd.sim.clock import TICKS_PER_S
+from swarmd.world import World
+from tests.backends import VirtualSwarm, drain, next_event, virtual_swarm, wait_for
+
+MS = TICKS_PER_S // 1000
+
+
+def signed(delta: int) -> int:
+    return ((delta + (1 << 39)) & TS_MASK) - (1 << 39)
+
+
+# --- configuration and edge cases without a network --------------------------------------------
+
+
+class _Entity:
+    def __init__(self) -> None:
+        self.puts: list[bytes] = []
+        self.undeclared = 0
+
+    def put(self, payload: bytes) -> None:
+        self.puts.append(payload)
+
+    def undeclare(self) -> None:
+        self.undeclared += 1
+
+
+class _FakeSession:
+    """Just enough of a zenoh session to declare things; nothing ever arrives."""
+
+    def __init__(self) -> None:
+        self.entities: list[_Entity] = []
+
+    def _new(self, *args: Any, **kwargs: Any) -> _Entity:
+        entity = _Entity()
+        self.entities.append(entity)
+        return entity
+
+    declare_publisher = declare_subscriber = declare_token = _new
+
+    def liveliness(self) -> _FakeSession:
+        return self
+
+
+def test_registry_and_options() -> None:
+    assert load_backend("zenoh") is ZenohMediumBackend
+    with pytest.raises(ValueError, match="'colour'"):
+        ZenohMediumBackend({"colour": 1}, swarm="t", address=1, session=None)
+    for bad in ({"latency_s": -1}, {"latency_s": "1"}, {"max_queue": 1.5}, {"tx_timeout_s": 0}):
+        with pytest.raises(ValueError, match=r"backends\.zenoh"):
+            ZenohMediumBackend(bad, swarm="t", address=1, session=None)
+    with pytest.raises(ValueError, match="address"):
+        ZenohMediumBackend({}, swarm="t", address=255, session=None)
+    b = ZenohMediumBackend({"latency_s": 0, "max_queue": 5}, swarm="t", address=1, session=None)
+    assert b.name == "zenoh" and b.health.state is BackendState.CONNECTING
+    assert b.radio_time() is None
+
+
+async def test_down_timeout_overflow_and_close_with_a_fake_session() -> None:
+    session = _FakeSession()
+    b = ZenohMediumBackend({"tx_timeout_s": 0.01, "max_queue": 3}, swarm="t", address=1,
+                           session=session)  # fmt: skip
+    with pytest.raises(RuntimeError):
+        b.transmit(b"x")  # not started
+    await b.start()
+    assert b.transmit(b"x") == 1  # the world was never seen
+    assert b.events.get_nowait() == TxDone(1, None, "backend-down")
+    b._on_world(True)
+    assert b.events.get_nowait() == StateChanged(BackendState.UP, "world alive")
+    with pytest.raises(ValueError):
+        b.transmit(b"")  # a local misuse raises; no handle is used up
+    assert b.transmit(b"y") == 2
+    assert session.entities[0].puts  # the TX request went out
+    assert await next_event(b, TxDone) == TxDone(2, None, "timeout")  # nobody answered
+    assert b.health.tx_failed == {"backend-down": 1, "timeout": 1}
+    # An unbounded queue that counts: past max_queue the oldest event goes.
+    for handle in range(10, 15):
+        b._fail(handle, "busy")
+    assert [e.handle for e in drain(b) if isinstance(e, TxDone)] == [12, 13, 14]
+    assert b.health.dropped["queue-overflow"] == 2
+    await b.close()
+    await b.close()  # idempotent
+    assert all(e.undeclared == 1 for e in session.entities)
+    b._on_air("swarmd/t/world/medium/air/2", b"late callback", time.monotonic())  # ignored
+    assert b.health.dropped == {"queue-overflow": 2}
+
+
+# --- against a world -------------------------------------------------------------------------
+
+
+async def test_each_tx_is_one_air_message_txdone_and_rx_everywhere_else() -> None:
+    async with virtual_swarm((1, 2, 3)) as sw:
+        seen: list[str] = []
+        probe = sw.sessions[1].declare_subscriber(
+            world_key("t", "medium/air/**"), lambda s: seen.append(str(s.key_expr))
+        )
+        try:
+            world, b = sw.world, sw.backends
+            handle = b[1].transmit(b"hello")
+            done = await next_event(b[1], TxDone)
+            assert done.handle == handle and done.status == "ok" and done.tx_ts is not None
+            start = world.clock(1).true_time_of(done.tx_ts, near_true_time=world.now())
+            for addr in (2, 3):
+                rx = await next_event(b[addr], RxFrame)
+                assert rx.data == b"hello"
+                d = math.dist(world.position(1), world.position(addr))
+                ideal = world.clock(addr).ticks_at(start + d / SPEED_OF_LIGHT)
+                assert abs(signed(rx.rx_ts - ideal)) < 0.5 / (SPEED_OF_LIGHT / TICKS_PER_S)
+                power = world.medium.channel.rx_power_dbm(d)
+                assert rx.quality.rx_power_dbm == pytest.approx(power, abs=0.006)
+                assert rx.quality.fp_power_dbm == rx.quality.rx_power_dbm
+                assert b[addr].health.rx_frames == 1
+            await asyncio.sleep(0.05)
+            assert seen == ["swarmd/t/world/medium/air/1"]
+            assert drain(b[1]) == []  # no RxFrame of our own frame
+            assert b[1].health.tx_done == b[1].health.tx_requested == 1
+            stats = world.stats
+            assert stats["requests"] == stats["transmitted"] == 1
+            assert stats["deliveries"] == 2 and stats["members"] == [1, 2, 3]
+            # Every node now has a radio clock estimate (precision: see the next test).
+            for addr in (1, 2, 3):
+                estimate = b[addr].radio_time()
+                assert estimate is not None
+                assert abs(signed(estimate - world.radio_time(addr))) < 20 * MS
+            # Handles are distinct and each TxDone names its own.
+            handles = [b[2].transmit(bytes([i])) for i in range(3)]
+            got = [(await next_event(b[2], TxDone)).handle for _ in handles]
+            assert sorted(got) == handles
+        finally:
+            probe.undeclare()
+
+
+async def test_radio_time_is_good_to_a_millisecond() -> None:
+    """The estimate keeps the least-delayed of recent samples, so a few frames suffice."""
+    async with virtual_swarm((1, 2)) as sw:
+        for _ in range(15):
+            for a in (1, 2):
+                sw.backends[a].transmit(b"tick")
+                await next_event(sw.backends[a], TxDone)
+            await asyncio.sleep(0.005)
+        for a in (1, 2):
+            errors = []
+            for _ in range(5):
+                estimate = sw.backends[a].radio_time()
+                assert estimate is not None
+                errors.append(signed(estimate - sw.world.radio_time(a)) / MS)
+                await asyncio.sleep(0.01)
+            assert max(abs(e) for e in errors) < 1.0, errors
+
+
+async def _exchange(sw: VirtualSwarm, cores: dict[int, SwarmRanging], sender: int) -> None:
+    """One ranging message of ``sender`` through the world to every other core."""
+    loop = asyncio.get_running_loop()
+    msg = cores[sender].build_message(loop.time())
+    sw.backends[sender].transmit(wire.encode(msg))
+    done = await next_event(sw.backends[sender], TxDone)
+    assert done.status == "ok" and done.tx_ts is not None
+    cores[sender].tx_done(msg.seq, done.tx_ts, loop.time())
+    for addr, core in cores.items():
+        if addr != sender:
+            rx = await next_event(sw.backends[addr], RxFrame)
+            core.receive_frame(rx.data, rx.rx_ts, loop.time())
+
+
+async def test_ranging_through_the_world_matches_the_truth() -> None:
+    async with virtual_swarm((1, 2, 3)) as sw:
+        cores = {a: SwarmRanging(a) for a in sw.backends}
+        distances: list[tuple[int, DistanceMeasured]] = []
+        for _ in range(6):
+            for sender in cores:
+                await _exchange(sw, cores, sender)
+                await asyncio.sleep(0.003)
+            for addr, core in cores.items():
+                distances += [(addr, e) for e in core.events() if isinstance(e, DistanceMeasured)]
+        pairs = {(a, e.peer) for a, e in distances}
+        assert pairs == {(a, p) for a in cores for p in cores if a != p}
+        for addr, e in distances:
+            truth = math.dist(sw.world.position(addr), sw.world.position(e.peer))
+            assert abs(e.distance_m - truth) < 0.3, (addr, e.peer, e.distance_m, truth)
+
+
+async def test_delayed_tx_lands_at_the_requested_time_and_a_past_one_is_late() -> None:
+    async with virtual_swarm((1, 2)) as sw:
+        world, b = sw.world, sw.backends
+        b[1].transmit(b"sync")  # one immediate frame gives the clock estimate
+        await next_event(b[1], TxDone)
+        await next_event(b[2], RxFrame)
+        now = b[1].radio_time()
+        assert now is not None
+        at = (now + 20 * MS) & TS_MASK
+        handle = b[1].transmit(b"on time", at_ts=at)
+        done = await next_event(b[1], TxDone)
+        assert done == TxDone(handle, at, "ok")
+        rx = await next_event(b[2], RxFrame)
+        start = world.clock(1).true_time_of(at, near_true_time=world.now())
+        d = math.dist(world.position(1), world.position(2))
+        ideal = world.clock(2).ticks_at(start + d / SPEED_OF_LIGHT)
+        assert rx.data == b"on time" and abs(signed(rx.rx_ts - ideal)) < 200
+        late = b[1].transmit(b"too late", at_ts=(now - 50 * MS) & TS_MASK)
+        assert await next_event(b[1], TxDone) == TxDone(late, None, "late")
+        await asyncio.sleep(0.03)
+        assert drain(b[2]) == []
+        assert world.stats["late"] == 1 and b[1].health.tx_failed == {"late": 1}
+
+
+async def test_a_node_that_leaves_stops_receiving_and_one_that_sends_joins() -> None:
+    async with virtual_swarm((1, 2, 3)) as sw:
+        world, b = sw.world, sw.backends
+        sw.undeclare_token(3)
+        await wait_for(lambda: world.members == (1, 2), what="node 3 gone")
+        b[1].transmit(b"without 3")
+        await next_event(b[2], RxFrame)
+        await asyncio.sleep(0.03)
+        assert drain(b[3]) == []
+        # A node without a token that transmits is accepted, and then receives again.
+        b[3].transmit(b"me again")
+        assert (await next_event(b[3], TxDone)).status == "ok"
+        assert (await next_event(b[1], RxFrame)).data == b"me again"
+        assert world.members == (1, 2, 3)
+        b[2].transmit(b"to all")
+        assert (await next_event(b[3], RxFrame)).data == b"to all"
+        assert world.stats["left"] == 1
+
+
+async def test_world_restart_is_down_then_up_and_the_clock_runs_on() -> None:
+    async with virtual_swarm((1, 2)) as sw:
+        b = sw.backends
+        b[1].transmit(b"before")
+        before = await next_event(b[1], TxDone)
+        assert before.tx_ts is not None
+        drift = sw.world.clock(1).drift_ppm
+        await sw.world.close()
+        assert await next_event(b[1], StateChanged) == StateChanged(BackendState.DOWN, "world gone")
+        handle = b[1].transmit(b"nobody there")
+        assert b[1].events.get_nowait() == TxDone(handle, None, "backend-down")
+        sw.world = World(sw.config)
+        await sw.world.start()
+        # Node 1 has seen its DOWN already; node 2 sees both now.
+        for addr, expected in ((1, ["up"]), (2, ["down", "up"])):
+            states = [(await next_event(b[addr], StateChanged)).state for _ in expected]
+            assert states == expected
+            assert b[addr].health.reconnects == 1
+        b[1].transmit(b"after")
+        after = await next_event(b[1], TxDone)
+        assert after.status == "ok" and after.tx_ts is not None
+        assert (await next_event(b[2], RxFrame)).data == b"after"
+        # Same seed, same radio clocks, and they kept running through the restart.
+        assert sw.world.clock(1).drift_ppm == drift
+        estimate = b[1].radio_time()
+        assert estimate is not None  # a jump would be anything in the 17 s wrap
+        assert abs(signed(estimate - sw.world.radio_time(1))) < 20 * MS
+        assert b[1].health.tx_failed == {"backend-down": 1}
+
+
+async def test_malformed_and_stray_medium_messages_are_counted_not_raised() -> None:
+    async with virtual_swarm((1,)) as sw:
+        b = sw.backends[1]
+        session = sw.sessions[1]
+
+        def put(leaf: str, payload: bytes) -> None:
+            session.put(world_key("t", f"medium/air/{leaf}"), payload)
+
+        put("9", b"")
+        put("9", b"\x01\x01" + bytes(30))  # a TX request on an air key
+        put("9", encode_air(9, 1, "ok", 5, b"x")[:-1] + b"")  # truncated frame
+        put("8", encode_air(9, 1, "ok", 5, b"x", [(1, 5, None, None)]))  # key says 8
+        put("1", encode_air(1, 4242, "ok", 5, b"x"))  # our address, a handle we never used
+        put("9", encode_air(9, 1, "ok", 5, b"for 2", [(2, 5, None, None)]))  # not for us
+        await wait_for(lambda: sum(b.health.dropped.values()) >= 5, what="drops")
+        await asyncio.sleep(0.02)
+        assert b.health.dropped == {
+            "malformed:truncated": 2,
+            "malformed:bad-type": 1,
+            "src-mismatch": 1,
+            "unknown-handle": 1,
+        }
+        assert drain(b) == []
+        # Still working.
+        b.transmit(b"ok")
+        assert (await next_event(b, TxDone)).status == "ok"
+
+
+async def test_many_frames_from_many_nodes() -> None:
+    """A burst from six nodes: every request answered once; losses only by the medium's rules."""
+    addrs = (1, 2, 3, 4, 5, 6)
+    async with virtual_swarm(addrs) as sw:
+        for _ in range(10):
+            for a in addrs:
+                sw.backends[a].transmit(b"burst %d" % a)
+            await asyncio.sleep(0.01)
+        dones = {a: [await next_event(sw.backends[a], TxDone) for _ in range(10)] for a in addrs}
+        assert all(len({d.handle for d in ds}) == 10 for ds in dones.values())
+        await asyncio.sleep(0.05)
+        stats = sw.world.stats
+        assert stats["requests"] == 60
+        assert stats["transmitted"] + stats["busy"] + stats["late"] == 60
+        lost = sum(stats["losses"].values())
+        assert stats["deliveries"] + lost == 5 * stats["transmitted"]
+        received = sum(sw.backends[a].health.rx_frames for a in addrs)
+        assert received == stats["deliveries"]

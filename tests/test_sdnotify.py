@@ -1,0 +1,154 @@
+"""The systemd notify client against real AF_UNIX datagram sockets, as systemd provides them."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import socket
+import subprocess
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from swarmd.sdnotify import Notifier
+
+REPO = Path(__file__).resolve().parent.parent
+UNIT = REPO / "deploy" / "systemd" / "swarmd@.service"
+
+
+def _receive(sock: socket.socket) -> str:
+    return sock.recv(4096).decode()
+
+
+@pytest.fixture
+def path_socket(tmp_path: Path) -> Iterator[tuple[socket.socket, str]]:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    path = str(tmp_path / "notify.sock")
+    sock.bind(path)
+    sock.settimeout(2.0)
+    yield sock, path
+    sock.close()
+
+
+@pytest.fixture
+def abstract_socket() -> Iterator[tuple[socket.socket, str]]:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    name = f"swarmd-test-{uuid.uuid4().hex}"
+    sock.bind("\0" + name)
+    sock.settimeout(2.0)
+    yield sock, "@" + name
+    sock.close()
+
+
+@pytest.mark.parametrize("which", ["path_socket", "abstract_socket"])
+def test_messages_reach_the_socket(which: str, request: pytest.FixtureRequest) -> None:
+    sock, address = request.getfixturevalue(which)
+    n = Notifier({"NOTIFY_SOCKET": address})
+    assert n.enabled
+    assert n.ready()
+    assert _receive(sock) == "READY=1"
+    assert n.watchdog()
+    assert _receive(sock) == "WATCHDOG=1"
+    assert n.status("3 peers\nranging")
+    assert _receive(sock) == "STATUS=3 peers ranging"
+    assert n.ready(status="up")
+    assert _receive(sock) == "READY=1\nSTATUS=up"
+    assert n.stopping()
+    assert _receive(sock) == "STOPPING=1"
+    n.close()
+    assert not n.watchdog()
+
+
+def test_no_socket_is_a_silent_no_op() -> None:
+    n = Notifier({})
+    assert not n.enabled
+    assert not n.ready()
+    assert not n.watchdog()
+    assert not n.status("x")
+    assert not n.stopping()
+    assert n.watchdog_interval() is None
+
+
+def test_missing_socket_file_does_not_raise(tmp_path: Path) -> None:
+    n = Notifier({"NOTIFY_SOCKET": str(tmp_path / "gone.sock")})
+    assert n.enabled
+    assert not n.ready()
+
+
+def test_watchdog_interval() -> None:
+    me = str(os.getpid())
+    assert Notifier({"WATCHDOG_USEC": "10000000"}).watchdog_interval() == 5.0
+    assert Notifier({"WATCHDOG_USEC": "10000000", "WATCHDOG_PID": me}).watchdog_interval() == 5.0
+    other = str(os.getpid() + 1)
+    assert (
+        Notifier({"WATCHDOG_USEC": "10000000", "WATCHDOG_PID": other}).watchdog_interval() is None
+    )
+    assert Notifier({"WATCHDOG_USEC": "0"}).watchdog_interval() is None
+    assert Notifier({"WATCHDOG_USEC": "soon"}).watchdog_interval() is None
+
+
+def test_unit_file_has_the_required_settings() -> None:
+    text = UNIT.read_text()
+    for line in (
+        "Type=notify",
+        "NotifyAccess=main",
+        "WatchdogSec=10s",
+        "Restart=on-failure",
+        "RestartSec=2s",
+        "RestartPreventExitStatus=2",
+        "ExecStart=/opt/swarmd/venv/bin/swarmd run --config /etc/swarmd/%i.toml",
+        "After=network-online.target",
+        "Wants=network-online.target",
+        "NoNewPrivileges=yes",
+        "ProtectSystem=strict",
+        "CapabilityBoundingSet=",
+    ):
+        assert line in text.splitlines(), line
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not found")
+def test_unit_file_verifies(tmp_path: Path) -> None:
+    # verify needs the ExecStart binary to exist: point it at a stand-in in a copy of the unit.
+    fake = tmp_path / "swarmd"
+    fake.write_text("#!/bin/sh\n")
+    fake.chmod(0o755)
+    unit = tmp_path / "swarmd@.service"
+    unit.write_text(UNIT.read_text().replace("/opt/swarmd/venv/bin/swarmd", str(fake)))
+    instance = tmp_path / "swarmd@node1.service"
+    instance.symlink_to(unit)
+    result = subprocess.run(
+        ["systemd-analyze", "verify", str(instance)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    # Warnings name the unit file (e.g. an unknown key); complaints about other units are not ours.
+    ours = [line for line in result.stderr.splitlines() if "swarmd@" in line]
+    assert not ours, result.stderr
+    assert result.returncode == 0, result.stderr
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not found")
+def test_unit_file_security_exposure(tmp_path: Path) -> None:
+    fake = tmp_path / "swarmd"
+    fake.write_text("#!/bin/sh\n")
+    fake.chmod(0o755)
+    unit = tmp_path / "swarmd@.service"
+    unit.write_text(UNIT.read_text().replace("/opt/swarmd/venv/bin/swarmd", str(fake)))
+    instance = tmp_path / "swarmd@node1.service"
+    instance.symlink_to(unit)
+    result = subprocess.run(
+        ["systemd-analyze", "security", "--offline=true", "--threshold=25", str(instance)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    if "Unknown option" in result.stderr or "unrecognized option" in result.stderr:
+        pytest.skip("this systemd-analyze has no --offline")
+    match = re.search(r"Overall exposure level for \S+: ([0-9.]+)", result.stdout)
+    assert match, result.stdout + result.stderr
+    # systemd 252 rates the unit 1.9 ("OK"); anything above 2.5 means hardening was lost.
+    assert float(match.group(1)) <= 2.5, result.stdout
