@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test bench experiments clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,15 @@ test: $(STAMP)
 	$(BIN)/mypy
 	$(BIN)/pytest -q
 
+# Benchmarks and full experiments: long, not part of `make test` (docs/benchmarks.md, docs/experiments.md).
 bench: $(STAMP)
 	$(BIN)/swarmd bench ranging
+	$(BIN)/swarmd bench sim
+	$(BIN)/swarmd bench daemon
+
+EXPERIMENTS := table1-reception fig13-density fig10-mismatch accuracy-motion bus-boarding
+experiments: $(STAMP)
+	for e in $(EXPERIMENTS); do $(BIN)/swarmd experiment $$e --out docs/experiments/$$e || exit 1; done
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
