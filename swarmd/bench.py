@@ -1,4 +1,4 @@
-"""Micro-benchmarks of the hot paths (``swarmd bench ranging``).
+"""Benchmarks of the hot paths (``swarmd bench ranging``, ``swarmd bench sim``).
 
 The ranging benchmark records what one node hears in a fully connected swarm
 (every node hears every other, no loss) and replays it into a fresh node,
@@ -8,11 +8,17 @@ timing only the work the node would do on hardware:
 * TX path: build the next message + encode it.
 
 Each figure is the median over ``repeat`` rounds of the mean per operation.
+
+The simulator benchmark runs whole simulations (:func:`run_sim_bench`): static,
+fully connected swarms of N nodes running SRv2 over the default medium, and
+reports simulated seconds per wall second and the wall time per reception.
+Results and the machine they were measured on are in ``docs/benchmarks.md``.
 """
 
 from __future__ import annotations
 
 import gc
+import math
 import random
 import statistics
 import time
@@ -22,6 +28,8 @@ from typing import TextIO
 from swarmd.mac import wire
 from swarmd.mac.dstwr import TS_MASK, metres_to_ticks, seconds_to_ticks
 from swarmd.mac.ranging import RangingConfig, SwarmRanging
+from swarmd.sim.engine import Simulation
+from swarmd.sim.scenario import RangingSection, Scenario, parse_scenario
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,4 +129,138 @@ def run_bench(target: str, *, neighbours: int, repeat: int, out: TextIO) -> int:
         f"  TX path (build message + encode):           "
         f"median {statistics.median(tx_samples) * 1e6:.2f} us per message\n"
     )
+    return 0
+
+
+# --- the simulator --------------------------------------------------------------------------
+
+#: Swarm sizes of ``swarmd bench sim`` and the simulated time of each run (the issue's figures).
+SIM_BENCH_NODES = (10, 25, 50, 100)
+SIM_BENCH_DURATION_S = 200.0
+#: Real-time factors asked for (simulated s per wall s), by swarm size.
+SIM_BENCH_TARGETS = {25: 20.0, 100: 2.0}
+#: The ranging core's default neighbour-table limit (RangingConfig.max_neighbors).
+_DEFAULT_MAX_NEIGHBORS = RangingSection().max_neighbors
+
+
+def sim_bench_scenario(nodes: int, duration_s: float, seed: int = 1) -> Scenario:
+    """The benchmark swarm: static, fully connected, SRv2, periods U[40, 80] ms, default medium.
+
+    Every node must keep a table for every other one, so ``max_neighbors`` is raised
+    to ``nodes - 1`` where the default (32) is too small; otherwise, beyond 33 nodes,
+    messages from new neighbours would be dropped as "table-full" and the core would
+    do less work than a real swarm of that size. ``max_units`` keeps its default (24)
+    so that frames stay DW3000-sized: each message reports 24 of the neighbours.
+    """
+    return parse_scenario(
+        {
+            "name": f"bench-sim-{nodes}",
+            "nodes": nodes,
+            "duration_s": duration_s,
+            "seed": seed,
+            "ranging": {
+                "protocol": "srv2",
+                "max_neighbors": max(_DEFAULT_MAX_NEIGHBORS, nodes - 1),
+            },
+            "schedule": {"model": "uniform", "min_ms": 40.0, "max_ms": 80.0},
+            "mobility": {"model": "static-random", "box_m": [4.0, 4.0, 0.5]},
+        },
+        "bench",
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class SimBenchRow:
+    """One simulation of the benchmark and what it cost."""
+
+    nodes: int
+    sim_s: float
+    wall_s: float
+    #: Fates the medium decided: one per frame and node in range (N - 1 per frame here).
+    receptions: int
+    #: Receptions handed to the ranging cores (the rest were lost on air or in the RX queue).
+    processed: int
+    max_neighbors: int
+    #: Messages the cores dropped because their neighbour tables were full.
+    table_full: int
+
+    @property
+    def speed(self) -> float:
+        """Simulated seconds per wall second."""
+        return self.sim_s / self.wall_s
+
+    @property
+    def us_per_reception(self) -> float:
+        """Wall time per reception, µs (NaN for a run too short to send a frame)."""
+        return self.wall_s / self.receptions * 1e6 if self.receptions else math.nan
+
+
+def time_sim(nodes: int, duration_s: float, seed: int = 1) -> SimBenchRow:
+    """Run one benchmark simulation; the wall time covers ``Simulation.run`` only (no setup)."""
+    scenario = sim_bench_scenario(nodes, duration_s, seed)
+    sim = Simulation(scenario)
+    gc.collect()
+    start = time.perf_counter()
+    result = sim.run()
+    wall = time.perf_counter() - start
+    totals = result["totals"]
+    table_full = sum(n.core.counters.dropped.get("table-full", 0) for n in sim.nodes.values())
+    return SimBenchRow(
+        nodes=nodes,
+        sim_s=sim.duration,
+        wall_s=wall,
+        receptions=totals["frames_sent_to_peers"],
+        processed=totals["frames_received"],
+        max_neighbors=sim.config.max_neighbors,
+        table_full=table_full,
+    )
+
+
+def run_sim_bench(*, nodes: list[int], duration_s: float, out: TextIO) -> int:
+    """``swarmd bench sim``: one simulation per swarm size, one table row as each finishes.
+
+    Raises ValueError for a size outside 2..254 or a duration that is not positive.
+    """
+    bad = [n for n in nodes if not 2 <= n <= 254]
+    if not nodes or bad:
+        raise ValueError(f"swarm sizes must be 2..254, got {nodes!r}")
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration must be > 0 s, got {duration_s!r}")
+    # The protocol settings shared by every size (only max_neighbors depends on N).
+    config = sim_bench_scenario(nodes[0], duration_s).ranging.to_config()
+    out.write(
+        f"sim bench: srv2 k={config.carried_stamps}, max_units {config.max_units}, static "
+        f"fully connected swarm in a 4 x 4 x 0.5 m box, periods U[40, 80] ms (mean 60 ms), "
+        f"default medium, seed 1, {duration_s:g} simulated s per size\n"
+        f"  receptions: one per frame and node in range (what the medium decides); "
+        f"processed: handed to a ranging core\n"
+        f"{'N':>5} {'sim s':>7} {'wall s':>8} {'sim s/wall s':>13} {'receptions/sim s':>17} "
+        f"{'processed/sim s':>16} {'us/reception':>13}\n"
+    )
+    out.flush()
+    rows: list[SimBenchRow] = []
+    for n in nodes:
+        row = time_sim(n, duration_s)
+        rows.append(row)
+        out.write(
+            f"{row.nodes:>5} {row.sim_s:>7g} {row.wall_s:>8.2f} {row.speed:>13.2f} "
+            f"{row.receptions / row.sim_s:>17,.0f} {row.processed / row.sim_s:>16,.0f} "
+            f"{row.us_per_reception:>13.2f}\n"
+        )
+        out.flush()
+    for row in rows:
+        if row.max_neighbors > _DEFAULT_MAX_NEIGHBORS:
+            out.write(
+                f"  N={row.nodes}: max_neighbors raised from {_DEFAULT_MAX_NEIGHBORS} to "
+                f"{row.max_neighbors} so every node keeps a table per neighbour"
+                f" (max_units stays {config.max_units})\n"
+            )
+        if row.table_full:
+            out.write(f"  N={row.nodes}: {row.table_full} messages dropped as table-full\n")
+        target = SIM_BENCH_TARGETS.get(row.nodes)
+        if target is not None:
+            verdict = "met" if row.speed >= target else "NOT met"
+            out.write(
+                f"  N={row.nodes}: {row.speed:.2f}x real time, target >= {target:g}x: {verdict}\n"
+            )
     return 0

@@ -12,6 +12,16 @@ where a node transmits before it has processed a frame it already received
 
 Each node has its own DW3000 clock (40-bit, offset, drift): timestamps, wraps
 and drift reach the cores exactly as on hardware.
+
+Every frame is encoded when it is sent and decoded once; all its receivers get
+that one decoded message, so they see exactly what the wire carries (body unit
+seqs modulo 2^16, body units looked up in place).
+
+Cost: for a 25-node swarm most of the time goes to the ranging cores
+themselves; the engine keeps its own per-reception work small (static swarms
+reuse each sender's neighbourhood and the true pair distances, per-node
+lookups instead of tuple-keyed ones). ``swarmd bench sim`` measures it
+(docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -32,8 +42,8 @@ from swarmd.mac.message import RangingMessage
 from swarmd.mac.ranging import ProtocolName, SwarmRanging
 from swarmd.mac.schedule import PeriodKind, PeriodModel
 from swarmd.sim.clock import NodeClock
-from swarmd.sim.medium import Medium, ReceiveQueue, Transmission
-from swarmd.sim.mobility import Mobility
+from swarmd.sim.medium import LOSS_REASONS, Medium, ReceiveQueue, Transmission
+from swarmd.sim.mobility import Mobility, Static
 from swarmd.sim.scenario import Scenario
 from swarmd.trace import TraceRecord
 
@@ -96,7 +106,7 @@ class PairCounts:
     regular: int = 0
     compensatory: int = 0
     error: RunningError = field(default_factory=RunningError)
-    error_by_kind: dict[str, RunningError] = field(default_factory=dict)
+    error_by_kind: dict[RangingKind, RunningError] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -121,12 +131,17 @@ class SimNode:
     #: Received frames waiting for the ranging task: (processing time, message, rx stamp).
     pending: deque[tuple[float, RangingMessage, int]] = field(default_factory=deque)
     sent: int = 0
+    #: This node's entries of Simulation.pairs, by peer (an int-keyed lookup per reception).
+    heard: dict[int, PairCounts] = field(default_factory=dict)
+    #: True distance to each peer, when nobody moves (else computed per distance).
+    static_truth: dict[int, float] | None = None
 
 
 @dataclass(slots=True)
 class _OnAir:
     tx: Transmission
     node: SimNode
+    #: The message as its receivers decode it from the frame.
     msg: RangingMessage
 
 
@@ -155,12 +170,17 @@ class Simulation:
         streams = {name: random.Random(master.getrandbits(64)) for name in
                    ("mobility", "clocks", "medium", "schedule")}  # fmt: skip
         self.mobility: Mobility = scenario.mobility.build(scenario.nodes, streams["mobility"])
+        #: Positions when nobody ever moves: the medium and the truth then reuse distances.
+        self.static_positions = (
+            self.mobility.positions if isinstance(self.mobility, Static) else None
+        )
         medium_cfg = scenario.medium
         self.medium = Medium(
             medium_cfg.phy_config(),
             medium_cfg.channel_config(),
             medium_cfg.error_config(),
             streams["medium"],
+            static_positions=self.static_positions,
         )
         self.mac_overhead = medium_cfg.phy.mac_overhead_bytes
         rx_cfg = medium_cfg.rx_config()
@@ -175,8 +195,13 @@ class Simulation:
                 period=scenario.schedule.model_for(addr),
                 rng=random.Random(streams["schedule"].getrandbits(64)),
             )
+        if self.static_positions is not None:
+            pos = self.static_positions
+            for addr, node in self.nodes.items():
+                node.static_truth = {p: _dist(pos[addr], pos[p]) for p in pos if p != addr}
         self.pairs: dict[tuple[int, int], PairCounts] = {}
-        self.losses: dict[str, int] = {}
+        #: Frames the medium delivered but a full receive queue dropped.
+        self.queue_overflows = 0
         self.trace: list[TraceRecord] | None = [] if record_trace else None
         self.on_distance = on_distance
         self._queue: list[tuple[float, int, int, object]] = []
@@ -188,84 +213,106 @@ class Simulation:
         self._order += 1
         heapq.heappush(self._queue, (t, self._order, kind, item))
 
-    def _positions(self, t: float) -> dict[int, tuple[float, float, float]]:
+    def _positions(self, t: float) -> dict[int, tuple[float, float, float]] | None:
+        """Everyone's position at ``t``; None for a static swarm (the medium has them)."""
+        if self.static_positions is not None:
+            return None
         pos = self.mobility.position
         return {a: pos(a, t) for a in self.nodes}
 
-    def _pair(self, node: int, peer: int) -> PairCounts:
-        pc = self.pairs.get((node, peer))
+    def _pair(self, node: SimNode, peer: int) -> PairCounts:
+        pc = node.heard.get(peer)
         if pc is None:
-            pc = self.pairs[(node, peer)] = PairCounts()
+            pc = node.heard[peer] = self.pairs[(node.addr, peer)] = PairCounts()
         return pc
 
     # -- node actions -----------------------------------------------------------------------
 
     def _process_pending(self, node: SimNode, until: float) -> None:
-        """Feed the core every queued reception whose processing is done by ``until``."""
+        """Feed the core every queued reception whose processing is done by ``until``.
+
+        The core's events are drained once after the batch: nothing in between
+        looks at them, and they come out in the same order as one by one.
+        """
         pending = node.pending
+        if not pending or pending[0][0] > until:
+            return
         core = node.core
+        heard = node.heard
         while pending and pending[0][0] <= until:
             done, msg, rx_ts = pending.popleft()
             core.receive(msg, rx_ts, done)
-            self._pair(node.addr, msg.src).received += 1
-            for event in core.events():
-                if isinstance(event, DistanceMeasured):
-                    self._record_distance(node.addr, event)
+            heard[msg.src].received += 1  # the pair exists: _end_tx counted the frame as sent
+        for event in core.events():
+            if isinstance(event, DistanceMeasured):
+                self._record_distance(node, event)
 
-    def _record_distance(self, addr: int, event: DistanceMeasured) -> None:
-        truth = _dist(self.mobility.position(addr, event.t), self.mobility.position(event.peer, event.t))
-        pc = self._pair(addr, event.peer)
-        if event.kind is RangingKind.REGULAR:
+    def _record_distance(self, node: SimNode, event: DistanceMeasured) -> None:
+        truths = node.static_truth
+        if truths is not None:
+            truth = truths[event.peer]
+        else:
+            pos = self.mobility.position
+            truth = _dist(pos(node.addr, event.t), pos(event.peer, event.t))
+        pc = node.heard[event.peer]  # exists: the node received the peer's frame
+        kind = event.kind
+        if kind is RangingKind.REGULAR:
             pc.regular += 1
         else:
             pc.compensatory += 1
         err = truth - event.distance_m
         pc.error.add(err)
-        by_kind = pc.error_by_kind.get(event.kind.value)
+        by_kind = pc.error_by_kind.get(kind)
         if by_kind is None:
-            by_kind = pc.error_by_kind[event.kind.value] = RunningError()
+            by_kind = pc.error_by_kind[kind] = RunningError()
         by_kind.add(err)
         if self.on_distance is not None:
-            self.on_distance(addr, event, truth)
+            self.on_distance(node.addr, event, truth)
 
     def _start_tx(self, node: SimNode, t: float) -> None:
         self._process_pending(node, t)
         core = node.core
         core.handle_timer(t)
         core.events()
-        msg = core.build_message(t)
-        frame = wire.encode(msg)
+        frame = wire.encode(core.build_message(t))
         tx = self.medium.begin(node.addr, t, len(frame) + self.mac_overhead, self._positions(t))
         node.sent += 1
-        self._push(tx.end, 1, _OnAir(tx, node, msg))
+        # Decoded once, shared by every receiver (messages are immutable).
+        self._push(tx.end, 1, _OnAir(tx, node, wire.decode(frame)))
         protocol_period = (
             core.period(node.period.period_s) if node.period.kind is PeriodKind.ADAPTIVE else None
         )
-        nxt = t + node.period.next_interval(node.rng, protocol_period)
+        # The node times its period with its own crystal, so drift moves phases apart.
+        nxt = t + node.period.next_interval(node.rng, protocol_period) / node.clock.rate
         if nxt < self.duration:
             self._push(nxt, 0, node)
 
     def _end_tx(self, on_air: _OnAir) -> None:
         tx, sender, msg = on_air.tx, on_air.node, on_air.msg
-        tx_ts = sender.clock.ticks_at(tx.start)
-        sender.core.tx_done(msg.seq, tx_ts, tx.end)
+        start, end, src = tx.start, tx.end, sender.addr
+        tx_ts = sender.clock.ticks_at(start)
+        sender.core.tx_done(msg.seq, tx_ts, end)
+        nodes = self.nodes
+        tracing = self.trace is not None
         rx: dict[int, int] = {}
         rx_t: dict[int, float] = {}
         for rec in self.medium.complete(tx):
-            receiver = self.nodes[rec.receiver]
-            self._pair(rec.receiver, sender.addr).sent += 1
+            receiver = nodes[rec.receiver]
+            pc = receiver.heard.get(src)
+            if pc is None:
+                pc = self._pair(receiver, src)
+            pc.sent += 1
             if not rec.ok:
-                reason = rec.reason or "lost"
-                self.losses[reason] = self.losses.get(reason, 0) + 1
-                continue
-            done = receiver.rxq.offer(tx.end, receiver.core.neighbor_count)
+                continue  # counted by reason in Medium.stats
+            done = receiver.rxq.offer(end, receiver.core.neighbor_count)
             if done is None:
-                self.losses["queue-overflow"] = self.losses.get("queue-overflow", 0) + 1
+                self.queue_overflows += 1
                 continue
-            rx_ts = receiver.clock.ticks_at(tx.start + rec.apparent_distance_m / SPEED_OF_LIGHT)
+            rx_ts = receiver.clock.ticks_at(start + rec.apparent_distance_m / SPEED_OF_LIGHT)
             receiver.pending.append((done, msg, rx_ts))
-            rx[rec.receiver] = rx_ts
-            rx_t[rec.receiver] = done
+            if tracing:
+                rx[rec.receiver] = rx_ts
+                rx_t[rec.receiver] = done
         if self.trace is not None:
             self.trace.append(
                 TraceRecord(
@@ -302,6 +349,18 @@ class Simulation:
             progress(self.duration)
         return self.result(wall)
 
+    @property
+    def losses(self) -> dict[str, int]:
+        """Frames lost at a node in range, by reason (only the reasons that occurred).
+
+        The medium counts its own reasons; the engine adds "queue-overflow".
+        """
+        stats = self.medium.stats
+        out: dict[str, int] = {r: stats[r] for r in LOSS_REASONS if stats[r]}
+        if self.queue_overflows:
+            out["queue-overflow"] = self.queue_overflows
+        return dict(sorted(out.items()))
+
     def trace_records(self) -> Iterator[TraceRecord]:
         """The delivery trace of the run, sorted by TX time (needs ``record_trace=True``)."""
         assert self.trace is not None, "run with record_trace=True"
@@ -313,7 +372,7 @@ class Simulation:
         regular = sum(p.regular for p in self.pairs.values())
         comp = sum(p.compensatory for p in self.pairs.values())
         total_err = RunningError()
-        by_kind: dict[str, RunningError] = {}
+        by_kind: dict[RangingKind, RunningError] = {}
         for p in self.pairs.values():
             total_err.merge(p.error)
             for k, e in p.error_by_kind.items():
@@ -335,13 +394,11 @@ class Simulation:
                 "reception_rate": received / sent if sent else 0.0,
                 "ranging_rate": distances / sent if sent else 0.0,
                 "ranging_per_reception": distances / received if received else 0.0,
-                "losses": dict(sorted(self.losses.items())),
+                "losses": self.losses,
                 "error_m": total_err.to_json(),
-                "error_m_by_kind": {k: e.to_json() for k, e in sorted(by_kind.items())},
+                "error_m_by_kind": {k.value: e.to_json() for k, e in sorted(by_kind.items())},
             },
-            "pairs": {
-                f"{n}<-{p}": self.pairs[(n, p)].to_json() for n, p in sorted(self.pairs)
-            },
+            "pairs": {f"{n}<-{p}": self.pairs[(n, p)].to_json() for n, p in sorted(self.pairs)},
             "timing": {
                 "wall_s": wall_s,
                 "sim_s_per_wall_s": self.duration / wall_s if wall_s > 0 else None,

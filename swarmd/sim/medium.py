@@ -12,7 +12,8 @@ The medium is driven by two calls per frame:
 
 * :meth:`Medium.begin` when the frame goes on air: the airtime comes from
   :class:`PhyConfig`, and the nodes within ``range_m`` of the sender (with
-  their true distances) are fixed from the positions passed in.
+  their true distances) are fixed from the positions passed in (or, for a
+  medium built with ``static_positions``, computed once per sender and reused).
 * :meth:`Medium.complete` at (or after) the frame's end: for every node in
   range except the sender, in ascending address order, the frame is received
   or lost for exactly one reason, checked in this order: ``"half-duplex"``
@@ -45,7 +46,7 @@ from dataclasses import dataclass
 from itertools import pairwise
 from random import Random
 from types import MappingProxyType
-from typing import Final, Literal
+from typing import Final, Literal, NamedTuple
 
 __all__ = [
     "CHIP_RATE_HZ",
@@ -55,6 +56,7 @@ __all__ = [
     "LossReason",
     "Medium",
     "PhyConfig",
+    "Positions",
     "RangingErrorConfig",
     "ReceiveQueue",
     "Reception",
@@ -191,7 +193,14 @@ class ChannelConfig:
     #: TX->RX dead time: a radio cannot start receiving a frame that begins less
     #: than this after its own TX ended.
     turnaround_s: float = _DEFAULT_TURNAROUND_S
-    #: Capture threshold in dB; None = any audible overlap destroys both frames.
+    #: Which overlaps destroy a frame at a receiver:
+    #: "overlap" -- any audible overlap destroys both frames (pure ALOHA);
+    #: "preamble" -- a UWB receiver locks onto the first preamble it detects, so a frame is
+    #: lost if the receiver was already receiving another frame when it began, or if another
+    #: frame begins during its SHR (preamble + SFD, before lock); a frame that begins after the
+    #: lock only adds sparse pulse interference and does not destroy it (see docs/medium.md).
+    collision_model: Literal["overlap", "preamble"] = "preamble"
+    #: Capture threshold in dB; None = no capture (the overlap rule alone decides).
     capture_db: float | None = None
     #: Log-distance path loss exponent (2 = free space).
     path_loss_exponent: float = 2.0
@@ -203,6 +212,10 @@ class ChannelConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.range_m) and self.range_m > 0):
             raise ValueError(f"range_m must be finite and > 0, got {self.range_m!r}")
+        if self.collision_model not in ("overlap", "preamble"):
+            raise ValueError(
+                f"collision_model must be 'overlap' or 'preamble', got {self.collision_model!r}"
+            )
         if self.per_model not in ("none", "logistic"):
             raise ValueError(f"per_model must be 'none' or 'logistic', got {self.per_model!r}")
         if not self.per_width_m > 0:
@@ -342,10 +355,13 @@ class ReceiveQueue:
     equals ``now`` has finished. Calls must come with nondecreasing ``now``.
     """
 
-    __slots__ = ("_done", "_free_at", "_last_now", "accepted", "config", "dropped")
+    __slots__ = ("_done", "_free_at", "_last_now", "_service_s", "accepted", "config", "dropped")
 
     def __init__(self, config: RxProcessingConfig | None = None) -> None:
         self.config = config if config is not None else RxProcessingConfig()
+        #: service_time_s(neighbours), memoised: the table interpolation would
+        #: otherwise run on every received frame, for a handful of distinct counts.
+        self._service_s: dict[int, float] = {}
         #: Completion times of frames not yet finished, in FIFO (= increasing) order.
         self._done: deque[float] = deque()
         #: Earliest time the task can start the next frame (after its sleep).
@@ -365,15 +381,24 @@ class ReceiveQueue:
 
     def offer(self, now: float, neighbours: int) -> float | None:
         """Enqueue a frame received at ``now``; its completion time, or None if dropped."""
-        self._advance(now)
+        # _advance(now), inlined: this runs for every frame delivered to every node.
+        if now < self._last_now:
+            raise ValueError(f"time went backwards: {now!r} < {self._last_now!r}")
+        self._last_now = now
+        done = self._done
+        while done and done[0] <= now:
+            done.popleft()
         cfg = self.config
-        if len(self._done) >= cfg.queue_len:
+        if len(done) >= cfg.queue_len:
             self.dropped += 1
             return None
-        begin = max(now, self._free_at)
-        finish = begin + cfg.service_time_s(neighbours)
+        service = self._service_s.get(neighbours)
+        if service is None:
+            service = self._service_s[neighbours] = cfg.service_time_s(neighbours)
+        free_at = self._free_at
+        finish = (free_at if free_at > now else now) + service  # max(now, free_at) + service
         self._free_at = finish + cfg.task_sleep_s
-        self._done.append(finish)
+        done.append(finish)
         self.accepted += 1
         return finish
 
@@ -402,9 +427,14 @@ class Transmission:
     distances: Mapping[int, float]
 
 
-@dataclass(frozen=True, slots=True)
-class Reception:
-    """The fate of one transmission at one node in range."""
+class Reception(NamedTuple):
+    """The fate of one transmission at one node in range.
+
+    A named tuple rather than a frozen dataclass: just as immutable and typed,
+    and several times cheaper to build, which matters because :meth:`Medium.complete`
+    makes one for every node in range of every frame (165 000 a simulated
+    second in a 100-node swarm).
+    """
 
     receiver: int
     ok: bool
@@ -416,18 +446,58 @@ class Reception:
     apparent_distance_m: float
 
 
+#: Builds a named tuple without its Python-level ``__new__`` (a third of the cost).
+_new_tuple: Final = tuple.__new__
+
+#: Where every node is: address -> (x, y, z), metres.
+Positions = Mapping[int, tuple[float, float, float]]
+
+
+class _Neighbourhood:
+    """The nodes within range of one sender and their distances, computed once from positions.
+
+    Kept per sender when the medium knows the nodes never move (``static_positions``),
+    so a frame's ``begin`` costs no distance computations at all.
+    """
+
+    __slots__ = ("clamped", "dist", "rx", "view")
+
+    def __init__(self, src: int, positions: Positions, range_m: float) -> None:
+        try:
+            here = positions[src]
+        except KeyError:
+            raise ValueError(f"no position for sender {src!r}") from None
+        dist_fn = math.dist
+        dist: dict[int, float] = {}
+        for node, pos in positions.items():
+            if node != src:
+                d = dist_fn(here, pos)
+                if d <= range_m:
+                    dist[node] = d
+        #: Receiver -> true distance (plain dict, for fast lookups in collision tests).
+        self.dist = dist
+        #: Receiver -> max(distance, 1 m), the near-field-clamped distance capture compares.
+        self.clamped = {node: max(d, 1.0) for node, d in dist.items()}
+        #: The same, read-only, as handed out in Transmission.distances.
+        self.view: Mapping[int, float] = MappingProxyType(dist)
+        #: (receiver, distance, clamped distance) in ascending address order: the order
+        #: fates are decided in.
+        self.rx = tuple((node, d, self.clamped[node]) for node, d in sorted(dist.items()))
+
+
 class _Air:
     """Internal record of a transmission; plain dict for fast per-receiver lookups."""
 
-    __slots__ = ("completed", "dist", "end", "rx", "src", "start", "tx")
+    __slots__ = ("clamped", "completed", "dist", "end", "rx", "src", "start", "tx")
 
-    def __init__(self, tx: Transmission, dist: dict[int, float]) -> None:
+    def __init__(self, tx: Transmission, hood: _Neighbourhood) -> None:
         self.tx = tx
         self.src = tx.src
         self.start = tx.start
         self.end = tx.end
-        self.dist = dist
-        self.rx = sorted(dist.items())
+        self.dist = hood.dist
+        self.clamped = hood.clamped
+        self.rx = hood.rx
         self.completed = False
 
 
@@ -437,6 +507,11 @@ class Medium:
     Inputs are :meth:`begin` (a frame goes on air) and :meth:`complete` (its
     end has been reached); both take all times explicitly and every random draw
     uses ``rng``, in receiver address order, so a seed replays exactly.
+
+    ``static_positions``: the nodes never move and these are their positions.
+    :meth:`begin` may then be called without positions, and each sender's
+    neighbourhood (who is in range, at what distance) is computed once and
+    reused for all its frames; the results are identical.
     """
 
     __slots__ = (
@@ -444,7 +519,10 @@ class Medium:
         "_capture_ratio",
         "_last_start",
         "_live",
+        "_lock_s",
         "_next_id",
+        "_static",
+        "_static_hoods",
         "_stats",
         "_stored",
         "channel",
@@ -459,6 +537,8 @@ class Medium:
         channel: ChannelConfig,
         errors: RangingErrorConfig,
         rng: Random,
+        *,
+        static_positions: Positions | None = None,
     ) -> None:
         self.phy = phy
         self.channel = channel
@@ -472,11 +552,19 @@ class Medium:
             if channel.capture_db is None
             else 10.0 ** (channel.capture_db / (10.0 * channel.path_loss_exponent))
         )
+        # "preamble" collisions: another frame starting within this long after a frame's
+        # start hits its SHR; "overlap": any overlap at all (infinite lock time).
+        self._lock_s = phy.shr_s() if channel.collision_model == "preamble" else math.inf
         self._stored: deque[_Air] = deque()
         self._live: dict[int, _Air] = {}
         self._next_id = 0
         self._last_start = -math.inf
         self._stats: dict[str, int] = {"transmissions": 0, "ok": 0} | dict.fromkeys(LOSS_REASONS, 0)
+        # A private copy: the caller cannot move a "static" node behind our back.
+        self._static: Positions | None = (
+            None if static_positions is None else MappingProxyType(dict(static_positions))
+        )
+        self._static_hoods: dict[int, _Neighbourhood] = {}
 
     # ---------------------------------------------------------------- inputs
 
@@ -485,22 +573,29 @@ class Medium:
         src: int,
         start: float,
         psdu_bytes: int,
-        positions: Mapping[int, tuple[float, float, float]],
+        positions: Positions | None = None,
     ) -> Transmission:
         """Register a frame that goes on air at ``start``.
 
         ``positions`` holds every node currently in the world (``src`` included);
-        only the distances from ``src`` are computed, once, here.
+        only the distances from ``src`` are computed, once, here. It may be
+        omitted when the medium was built with ``static_positions``.
         """
         if not start >= self._last_start:
             raise ValueError(
                 f"transmissions must begin in nondecreasing start order: "
                 f"{start!r} < {self._last_start!r}"
             )
-        try:
-            here = positions[src]
-        except KeyError:
-            raise ValueError(f"no position for sender {src!r}") from None
+        if positions is not None:
+            hood = _Neighbourhood(src, positions, self.channel.range_m)
+        elif self._static is not None:
+            cached = self._static_hoods.get(src)
+            if cached is None:
+                cached = _Neighbourhood(src, self._static, self.channel.range_m)
+                self._static_hoods[src] = cached
+            hood = cached
+        else:
+            raise ValueError("positions are required: the medium has no static_positions")
         for o in self._stored:
             if start < o.end:
                 if o.src == src:
@@ -513,20 +608,10 @@ class Medium:
         airtime = self._airtime.get(psdu_bytes)
         if airtime is None:
             airtime = self._airtime[psdu_bytes] = self.phy.airtime_s(psdu_bytes)
-        limit = self.channel.range_m
-        dist_fn = math.dist
-        dist: dict[int, float] = {}
-        for node, pos in positions.items():
-            if node != src:
-                d = dist_fn(here, pos)
-                if d <= limit:
-                    dist[node] = d
-        tx = Transmission(
-            self._next_id, src, start, start + airtime, psdu_bytes, MappingProxyType(dist)
-        )
+        tx = Transmission(self._next_id, src, start, start + airtime, psdu_bytes, hood.view)
         self._next_id += 1
         self._last_start = start
-        rec = _Air(tx, dist)
+        rec = _Air(tx, hood)
         self._stored.append(rec)
         self._live[tx.id] = rec
         self._stats["transmissions"] += 1
@@ -546,10 +631,11 @@ class Medium:
         # and interferers (frames overlapping [start, end]).
         busy: set[int] = set()
         interferers: list[_Air] = []
+        lock_end = start + self._lock_s
         for o in self._stored:
             if o is not rec and o.start < end and o.end + turnaround > start:
                 busy.add(o.src)
-                if o.end > start:
+                if o.end > start and o.start < lock_end:
                     interferers.append(o)
 
         channel = self.channel
@@ -558,27 +644,36 @@ class Medium:
         ratio = self._capture_ratio
         rng = self.rng
         rand = rng.random
-        sample = self.errors.sample_m
+        errors = self.errors
+        sample = errors.sample_m
+        # The usual error model is Gaussian noise only: then draw it right here, exactly
+        # as sample_m would (same draw, same arithmetic), saving a call per receiver.
+        gauss_only = errors.sigma_m > 0.0 and not errors.nlos_prob and not errors.outlier_prob
+        gauss = rng.gauss
+        sigma, bias = errors.sigma_m, errors.antenna_delay_bias_m
         nan = math.nan
         stats = self._stats
         out: list[Reception] = []
         append = out.append
-        for r, d in rec.rx:
+        lost = 0
+        for r, d, d_clamped in rec.rx:
             reason: LossReason | None = None
             if r in busy:
                 reason = "half-duplex"
-            elif interferers and _collides(r, d, interferers, ratio):
+            elif interferers and _collides(r, d_clamped, interferers, ratio):
                 reason = "collision"
             elif per_on and rand() < channel.per(d):
                 reason = "per"
             elif loss_prob > 0.0 and rand() < loss_prob:
                 reason = "random-loss"
             if reason is None:
-                append(Reception(r, True, None, d, d + sample(rng)))
-                stats["ok"] += 1
+                err = bias + gauss(0.0, sigma) if gauss_only else sample(rng)
+                append(_new_tuple(Reception, (r, True, None, d, d + err)))
             else:
-                append(Reception(r, False, reason, d, nan))
+                append(_new_tuple(Reception, (r, False, reason, d, nan)))
                 stats[reason] += 1
+                lost += 1
+        stats["ok"] += len(out) - lost
         self._prune()
         return out
 
@@ -616,12 +711,18 @@ class Medium:
             stored.popleft()
 
 
-def _collides(r: int, d: float, interferers: list[_Air], ratio: float | None) -> bool:
-    """True if some overlapping frame audible at ``r`` is not out-powered by ``ratio``."""
+def _collides(r: int, d_clamped: float, interferers: list[_Air], ratio: float | None) -> bool:
+    """True if some overlapping frame audible at ``r`` is not out-powered by ``ratio``.
+
+    ``d_clamped`` is max(distance, 1 m) from this frame's sender to ``r``. An
+    interferer out of range of ``r`` is not in its ``dist``: it does not interfere.
+    """
+    if ratio is None:
+        return any(r in o.dist for o in interferers)
+    # Capture: this frame survives an interferer whose clamped distance is at least this.
+    needed = ratio * d_clamped
     for o in interferers:
-        od = o.dist.get(r)
-        if od is None:
-            continue  # not audible at r (out of range): no interference
-        if ratio is None or max(od, 1.0) < ratio * max(d, 1.0):
+        od = o.clamped.get(r)
+        if od is not None and od < needed:
             return True
     return False

@@ -1,0 +1,414 @@
+"""The daemon benchmark (``swarmd bench daemon``): how many real node processes run in real time.
+
+For each swarm size N it starts, on a free loopback port, a ``swarmd router``,
+a ``swarmd world`` and N ``swarmd run`` nodes as real processes (the default
+schedule: periods U[40,80] ms, mean 60 ms), waits until every node's
+liveliness token ``swarmd/<swarm>/<n>/alive`` is seen, lets the swarm settle
+for ``settle_s``, and then measures a window of ``duration_s``:
+
+* status snapshots of every node (``swarmd/<swarm>/*/status``; each node replies
+  on its own key) at the start and at the end of the window; ``frames_sent``,
+  ``late_tx`` (a transmission started > 5 ms after its deadline), ``tx_failed``
+  and ``distances`` are the differences, so start-up is excluded;
+* ``rx_to_publish_p99_ms``: the worst node's p99, which each node computes over
+  its *last 10 000 samples* (not over the window: with few neighbours that
+  reaches back into start-up). It runs from the loop handling the frame to the
+  ``range`` put returning, so time a frame waits in the node's queue is not in it;
+* distances per second per ordered pair, counted by a subscriber on
+  ``swarmd/<swarm>/*/range`` (the bench process itself, a dashboard's load);
+* CPU of every process from ``/proc/<pid>/stat`` (utime + stime deltas), of the
+  bench process itself, and of the whole host from ``/proc/stat`` (which shows
+  load from anything else running on the machine).
+
+A row meets the bars when at most 1% of transmissions are late and the p99 is at
+most 5 ms. Everything is then stopped with SIGTERM (SIGKILL after a timeout).
+Results and the machine they were measured on are in ``docs/benchmarks.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import IO, Any, Final, TextIO
+
+#: The bars of the issue: late transmissions (fraction) and RX-to-publish p99 (ms).
+MAX_LATE_FRACTION: Final = 0.01
+MAX_P99_MS: Final = 5.0
+#: Mean transmission period of the default schedule, s (U[40,80] ms).
+MEAN_PERIOD_S: Final = 0.060
+
+_CLK_TCK: Final = os.sysconf("SC_CLK_TCK")
+_ROOT: Final = Path(__file__).resolve().parents[1]
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class DaemonBenchRow:
+    """What one swarm size measured; CPU figures are % of one core."""
+
+    nodes: int
+    window_s: float
+    frames_sent: int
+    late_tx: int
+    tx_failed: int
+    distances_counted: int
+    distances_received: int
+    p99_ms: float | None
+    world_cpu: float
+    router_cpu: float  # all routers
+    node_cpu_mean: float
+    node_cpu_max: float
+    observer_cpu: float
+    host_busy: float
+    host_steal: float
+    cpus: int
+    error: str | None = None
+
+    @property
+    def late_fraction(self) -> float:
+        """Late transmissions over transmissions in the window."""
+        return self.late_tx / self.frames_sent if self.frames_sent else 1.0
+
+    @property
+    def tx_hz_per_node(self) -> float:
+        """Transmissions per second per node (nominal ``1 / MEAN_PERIOD_S``)."""
+        return self.frames_sent / (self.nodes * self.window_s) if self.window_s > 0 else 0.0
+
+    @property
+    def distances_per_pair_hz(self) -> float:
+        """Distances received by the subscriber per second per ordered pair."""
+        pairs = self.nodes * (self.nodes - 1)
+        return self.distances_received / (pairs * self.window_s) if pairs and self.window_s else 0.0
+
+    @property
+    def swarm_cpu(self) -> float:
+        """CPU of router + world + nodes + the bench process, % of one core."""
+        return (
+            self.world_cpu + self.router_cpu + self.node_cpu_mean * self.nodes + self.observer_cpu
+        )
+
+    @property
+    def meets(self) -> bool:
+        """Both bars met (and the run completed)."""
+        return (
+            self.error is None
+            and self.frames_sent > 0
+            and self.late_fraction <= MAX_LATE_FRACTION
+            and self.p99_ms is not None
+            and self.p99_ms <= MAX_P99_MS
+        )
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _cpu_seconds(pid: int | None = None) -> float:
+    """utime + stime of a process (all its threads), s; 0 if it is gone."""
+    path = f"/proc/{pid}/stat" if pid is not None else "/proc/self/stat"
+    try:
+        with open(path) as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+
+
+def _host_times() -> tuple[float, float, float]:
+    """(busy, stolen, total) jiffies of all CPUs, from ``/proc/stat``.
+
+    Busy is user + nice + system + irq + softirq; stolen is time the hypervisor
+    gave to other guests (this machine is a VM).
+    """
+    with open("/proc/stat") as f:
+        user, nice, system, idle, iowait, irq, softirq, steal = (
+            int(v) for v in f.readline().split()[1:9]
+        )
+    busy = user + nice + system + irq + softirq
+    return float(busy), float(steal), float(busy + idle + iowait + steal)
+
+
+class _Procs:
+    """The swarm's processes, with stderr in temporary files (a full pipe would block them)."""
+
+    def __init__(self) -> None:
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._errs: dict[str, IO[bytes]] = {}
+        path = os.environ.get("PYTHONPATH")
+        self._env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(_ROOT), path])))
+
+    def spawn(self, name: str, *args: str) -> None:
+        err = tempfile.TemporaryFile()  # noqa: SIM115 (closed in close())
+        self._errs[name] = err
+        self.procs[name] = subprocess.Popen(
+            [sys.executable, "-m", "swarmd", *args],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, env=self._env,
+        )  # fmt: skip
+
+    def cpu(self) -> dict[str, float]:
+        return {name: _cpu_seconds(p.pid) for name, p in self.procs.items()}
+
+    def dead(self) -> list[str]:
+        return [name for name, p in self.procs.items() if p.poll() is not None]
+
+    def stderr_tail(self, name: str, chars: int = 300) -> str:
+        err = self._errs[name]
+        err.seek(0)
+        return err.read().decode(errors="replace")[-chars:].strip()
+
+    def stop(self, names: list[str], timeout: float = 10.0) -> None:
+        """SIGTERM ``names`` together; SIGKILL whatever is still running after ``timeout``."""
+        procs = [self.procs[n] for n in names if n in self.procs]
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        for proc in procs:
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def close(self) -> None:
+        for err in self._errs.values():
+            err.close()
+
+
+def _open_session(endpoint: str) -> Any:
+    import zenoh
+
+    from swarmd.config import ZenohSection, zenoh_config
+
+    return zenoh.open(zenoh_config(ZenohSection(connect=[endpoint])))
+
+
+def _status(session: Any, swarm: str, nodes: int, timeout: float = 10.0) -> dict[int, Any]:
+    """The counters of every node that answers ``swarmd/<swarm>/*/status``, by address."""
+    import zenoh
+
+    out: dict[int, Any] = {}
+    for _ in range(2):  # once more for nodes that did not answer in time
+        for reply in session.get(
+            f"swarmd/{swarm}/*/status", target=zenoh.QueryTarget.ALL, timeout=timeout
+        ):
+            if reply.ok is not None:
+                payload = json.loads(reply.ok.payload.to_bytes())
+                out[int(payload["node"])] = payload["counters"]
+        if len(out) >= nodes:
+            break
+    return out
+
+
+def _sum(before: dict[int, Any], after: dict[int, Any], field: str) -> int:
+    return sum(int(after[a][field]) - int(before[a][field]) for a in after if a in before)
+
+
+def _failed(counters: Any) -> int:
+    return sum(int(v) for v in counters["tx_failed"].values())
+
+
+def bench_swarm(
+    nodes: int,
+    *,
+    duration_s: float = 30.0,
+    settle_s: float = 2.0,
+    swarm: str = "bench",
+    routers: int = 1,
+    startup_timeout_s: float | None = None,
+) -> DaemonBenchRow:
+    """Start router(s) + world + ``nodes`` nodes, measure a ``duration_s`` window, stop them.
+
+    With ``routers`` > 1, routers 2.. connect to router 1 and the nodes are dealt out
+    to the routers in turn (node a to router (a - 1) mod ``routers``); the world and the
+    bench's subscriber use router 1. All of it still runs on this host.
+    """
+    endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in range(routers)]
+    endpoint = endpoints[0]
+    router_names = ["router"] + [f"router{k}" for k in range(2, routers + 1)]
+    procs = _Procs()
+    lock = threading.Lock()
+    alive: set[str] = set()
+    ranges = [0]
+    error: str | None = None
+    session: Any = None
+    entities: list[Any] = []
+    node_names = [f"node{a}" for a in range(1, nodes + 1)]
+    zero = DaemonBenchRow(nodes, 0.0, 0, 0, 0, 0, 0, None, 0, 0, 0, 0, 0, 0, 0, os.cpu_count() or 1)
+
+    def on_alive(sample: Any) -> None:
+        import zenoh
+
+        name = str(sample.key_expr).split("/")[2]
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(name)
+            else:
+                alive.discard(name)
+
+    def on_range(_sample: Any) -> None:
+        with lock:
+            ranges[0] += 1
+
+    try:
+        procs.spawn("router", "router", "--listen", endpoint)
+        for name, listen in zip(router_names[1:], endpoints[1:], strict=True):
+            procs.spawn(name, "router", "--listen", listen, "--connect", endpoint)
+        session = _open_session(endpoint)
+        entities.append(
+            session.liveliness().declare_subscriber(
+                f"swarmd/{swarm}/*/alive", on_alive, history=True
+            )
+        )
+        entities.append(session.declare_subscriber(f"swarmd/{swarm}/*/range", on_range))
+        procs.spawn("world", "world", "--swarm", swarm, "--nodes", str(nodes),
+                    "--connect", endpoint)  # fmt: skip
+        for addr in range(1, nodes + 1):
+            procs.spawn(f"node{addr}", "run", "--address", str(addr), "--swarm", swarm,
+                        "--connect", endpoints[(addr - 1) % routers])  # fmt: skip
+        wanted = {str(a) for a in range(1, nodes + 1)}
+        deadline = time.monotonic() + (startup_timeout_s or 60.0 + 2.0 * nodes)
+        while time.monotonic() < deadline and not procs.dead():
+            with lock:
+                if wanted <= alive:
+                    break
+            time.sleep(0.1)
+        with lock:
+            missing = sorted(wanted - alive, key=int)
+        if missing or procs.dead():
+            dead = procs.dead()
+            detail = "; ".join(f"{n}: {procs.stderr_tail(n)}" for n in dead[:2])
+            raise RuntimeError(f"not up: nodes {missing}, exited {dead} {detail}".strip())
+        time.sleep(settle_s)
+
+        cpu0, host0, self0 = procs.cpu(), _host_times(), _cpu_seconds()
+        t0 = time.monotonic()
+        with lock:
+            ranges0 = ranges[0]
+        before = _status(session, swarm, nodes)
+        time.sleep(duration_s)
+        cpu1, host1, self1 = procs.cpu(), _host_times(), _cpu_seconds()
+        t1 = time.monotonic()
+        with lock:
+            ranges1 = ranges[0]
+        after = _status(session, swarm, nodes)
+    except RuntimeError as exc:
+        return dataclasses.replace(zero, error=str(exc))
+    finally:
+        for entity in entities:
+            entity.undeclare()
+        if session is not None:
+            session.close()
+        procs.stop(node_names)
+        procs.stop(["world"])
+        procs.stop(router_names)
+        procs.close()
+
+    window = t1 - t0
+    if len(before) < nodes or len(after) < nodes:
+        error = f"status from {len(before)} / {len(after)} of {nodes} nodes"
+    if procs.dead() != list(procs.procs) and error is None:
+        error = "a process did not stop"
+
+    def pct(name: str) -> float:
+        return 100.0 * (cpu1[name] - cpu0[name]) / window
+
+    node_cpu = [pct(n) for n in node_names]
+    p99s = [c["rx_to_publish_p99_ms"] for c in after.values()]
+    p99 = max((p for p in p99s if p is not None), default=None)
+    if len([p for p in p99s if p is not None]) < len(p99s):
+        p99 = None  # a node without a single sample: no figure
+    busy, stolen, total = (b - a for a, b in zip(host0, host1, strict=True))
+    cpus = os.cpu_count() or 1
+    return DaemonBenchRow(
+        nodes=nodes,
+        window_s=window,
+        frames_sent=_sum(before, after, "frames_sent"),
+        late_tx=_sum(before, after, "late_tx"),
+        tx_failed=sum(_failed(after[a]) - _failed(before[a]) for a in after if a in before),
+        distances_counted=_sum(before, after, "distances"),
+        distances_received=ranges1 - ranges0,
+        p99_ms=p99,
+        world_cpu=pct("world"),
+        router_cpu=sum(pct(name) for name in router_names),
+        node_cpu_mean=sum(node_cpu) / len(node_cpu),
+        node_cpu_max=max(node_cpu),
+        observer_cpu=100.0 * (self1 - self0) / window,
+        host_busy=100.0 * cpus * busy / total if total else 0.0,
+        host_steal=100.0 * cpus * stolen / total if total else 0.0,
+        cpus=cpus,
+        error=error,
+    )
+
+
+HEADER: Final = (
+    f"{'N':>3} {'TX Hz':>6} {'late %':>7} {'p99 ms':>7} {'dist/s':>7} {'world':>6} "
+    f"{'router':>6} {'node':>5} {'bench':>6} {'swarm':>6} {'host':>6} {'steal':>5}  verdict"
+)
+
+
+def format_row(row: DaemonBenchRow) -> str:
+    """One table line (CPU in % of one core; swarm and host out of ``100 × cpus``)."""
+    if row.error is not None:
+        return f"{row.nodes:>3} -- {row.error}"
+    p99 = f"{row.p99_ms:>7.2f}" if row.p99_ms is not None else f"{'-':>7}"
+    verdict = "meets" if row.meets else "misses"
+    why = []
+    if row.late_fraction > MAX_LATE_FRACTION:
+        why.append("late")
+    if row.p99_ms is None or row.p99_ms > MAX_P99_MS:
+        why.append("p99")
+    return (
+        f"{row.nodes:>3} {row.tx_hz_per_node:>6.2f} {100 * row.late_fraction:>7.2f} {p99} "
+        f"{row.distances_per_pair_hz:>7.2f} {row.world_cpu:>6.1f} {row.router_cpu:>6.1f} "
+        f"{row.node_cpu_mean:>5.1f} {row.observer_cpu:>6.1f} {row.swarm_cpu:>6.1f} "
+        f"{row.host_busy:>6.1f} {row.host_steal:>5.1f}  {verdict}"
+        + (f" ({', '.join(why)})" if why else "")
+    )
+
+
+def run_daemon_bench(*, sizes: list[int], duration_s: float, out: TextIO, routers: int = 1) -> int:
+    """Benchmark each swarm size in ``sizes`` for ``duration_s``; print a table.
+
+    Returns 0 when every size was measured (whatever the verdicts), 1 otherwise.
+    """
+    cpus = os.cpu_count() or 1
+    out.write(
+        f"swarmd bench daemon: {routers} router(s) + world + N node processes on loopback, periods "
+        f"U[40,80] ms (nominal {1 / MEAN_PERIOD_S:.2f} TX/s per node), {duration_s:g} s "
+        f"per size after all are up, {cpus} CPUs\n"
+        f"bars: late (> 5 ms) <= {100 * MAX_LATE_FRACTION:g}% of transmissions, "
+        f"RX->publish p99 <= {MAX_P99_MS:g} ms\n\n"
+        f"{HEADER}\n{'-' * len(HEADER)}\n"
+    )
+    out.flush()
+    rows = []
+    for n in sizes:
+        row = bench_swarm(n, duration_s=duration_s, routers=routers)
+        rows.append(row)
+        out.write(format_row(row) + "\n")
+        out.flush()
+    out.write(
+        "\nTX Hz: transmissions per second per node; dist/s: distances received per second "
+        "per ordered pair;\nCPU in % of one core: world, router, mean node, the bench process "
+        f"(subscriber), swarm = all of them (of {100 * cpus}%),\nhost = the whole machine "
+        f"(of {100 * cpus}%, anything else running included), steal = CPU the hypervisor "
+        "gave to others.\nlate % and TX Hz are over the window; p99 is the worst node's, "
+        "over its last 10 000 RX->publish samples.\n"
+    )
+    passing = [r.nodes for r in rows if r.meets]
+    out.write(
+        f"largest N meeting both bars: {max(passing)}\n" if passing else "no size met both bars\n"
+    )
+    return 0 if all(r.error is None for r in rows) else 1
