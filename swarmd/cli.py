@@ -266,17 +266,29 @@ def cmd_demo(args: argparse.Namespace, out: TextIO) -> int:
     )  # fmt: skip
 
 
+def _sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise InputError(f"expected comma-separated integers, got {text!r}") from None
+    if not sizes or min(sizes) < 2:
+        raise InputError(f"swarm sizes must be >= 2, got {text!r}")
+    return sizes
+
+
 def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
+    if args.target == "daemon":
+        from swarmd.bench_daemon import run_daemon_bench
+
+        return run_daemon_bench(
+            sizes=_sizes(args.nodes or "5,10,15,20,25"), duration_s=args.duration or 30.0, out=out
+        )
     if args.target == "sim":
         from swarmd.bench import run_sim_bench
 
-        try:
-            sizes = [int(x) for x in args.nodes.split(",")]
-        except ValueError as exc:
-            raise InputError(
-                f"--nodes: expected comma-separated integers, got {args.nodes!r}"
-            ) from exc
-        return run_sim_bench(nodes=sizes, duration_s=args.duration, out=out)
+        return run_sim_bench(
+            nodes=_sizes(args.nodes or "10,25,50,100"), duration_s=args.duration or 200.0, out=out
+        )
     from swarmd.bench import run_bench
 
     return run_bench(args.target, neighbours=args.neighbours, repeat=args.repeat, out=out)
@@ -469,13 +481,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="benchmarks of the hot paths and the simulator",
         description="'ranging': the receive path of one frame and the building of one message "
         "for a node with many neighbours (medians in microseconds). 'sim': simulated seconds "
-        "per wall second for fully connected swarms of several sizes.",
+        "per wall second for fully connected swarms of several sizes. 'daemon': real "
+        "processes (router, world, N nodes) on this machine: late transmissions, "
+        "RX-to-publish latency and CPU per swarm size.",
     )
-    p.add_argument("target", choices=["ranging", "sim"], help="what to measure")
+    p.add_argument("target", choices=["ranging", "sim", "daemon"], help="what to measure")
     p.add_argument("--neighbours", type=int, default=26, help="ranging: neighbour count (26)")
     p.add_argument("--repeat", type=int, default=7, help="ranging: timing rounds (7)")
-    p.add_argument("--nodes", default="10,25,50,100", help="sim: swarm sizes (10,25,50,100)")
-    p.add_argument("--duration", type=float, default=200.0, help="sim: simulated seconds (200)")
+    p.add_argument(
+        "--nodes", default=None,
+        help="sim / daemon: swarm sizes (default 10,25,50,100 / 5,10,15,20,25)",
+    )  # fmt: skip
+    p.add_argument(
+        "--duration", type=float, default=None,
+        help="sim: simulated seconds (200); daemon: wall seconds per size (30)",
+    )  # fmt: skip
     p.set_defaults(func=cmd_bench)
     return parser
 
