@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import random
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -105,3 +106,29 @@ def test_lemma1_one_compensatory_per_inconsistent_duration(
         swarm.tx(2, t)
     during = [d for node, d in swarm.distances[before:] if node == 1]
     assert [d.kind for d in during] == [RangingKind.COMPENSATORY]
+
+
+def test_adaptive_period_follows_seed002_eq6_and_eq8() -> None:
+    """P = e0/(1-e0) * d/v per neighbour (Eq. 6), the node takes the minimum (Eq. 8)."""
+    from swarmd.mac.ranging import AdaptivePeriod, SwarmRanging
+
+    adaptive = AdaptivePeriod(e0=0.05, min_s=0.02, max_s=0.5, smoothing=1.0)
+    config = RangingConfig(adaptive=adaptive)
+    swarm = Swarm({1: (0.0, 0.0, 0.0), 2: (2.0, 0.0, 0.0), 3: (0.0, 4.0, 0.0)}, config)
+    node = swarm.nodes[1]
+    assert isinstance(node, SwarmRanging)
+    assert node.period(0.1) == 0.1  # no neighbours yet: the caller's own period
+    t = 0.0
+    for _ in range(40):  # node 2 recedes at 1 m/s, node 3 approaches at 0.2 m/s
+        swarm.positions[2] = (2.0 + t, 0.0, 0.0)
+        swarm.positions[3] = (0.0, 4.0 - 0.2 * t, 0.0)
+        for sender in (1, 2, 3):
+            t += 0.02
+            swarm.tx(sender, t)
+    d2, d3 = swarm.distance(1, 2), swarm.distance(1, 3)
+    factor = 0.05 / 0.95
+    expected = {2: factor * d2 / 1.0, 3: factor * d3 / 0.2}
+    by_peer = {n.peer: n.period_s for n in node.neighbors()}
+    assert by_peer[2] == pytest.approx(expected[2], rel=0.15)
+    assert by_peer[3] == pytest.approx(min(expected[3], 0.5), rel=0.15)
+    assert node.period(0.1) == pytest.approx(min(by_peer.values()))
