@@ -110,7 +110,7 @@ class RangingMessage(NamedTuple):
     def report_for(self, addr: int) -> BodyUnit | None:
         """The body unit addressed to ``addr`` (the first one, as the firmware scans), if any."""
         units = self.units
-        if isinstance(units, UnitIndex):
+        if not isinstance(units, tuple):  # a codec's UnitIndex (cheaper than an ABC check)
             return units.find(addr)
         for unit in units:
             if unit.addr == addr:

@@ -19,6 +19,7 @@ any experiment can switch protocol by name.
 from __future__ import annotations
 
 import bisect
+import math
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -223,6 +224,11 @@ class SwarmRanging:
         self._addresses: list[int] = []  # sorted, for address-order selection
         self._history = TxHistory(config.tx_history)
         self._lookup_tx = self._history.lookup
+        self._unwrap_seq = self._unwrap  # bound once: receive() passes it on every frame
+        # A lower bound of the earliest table expiry: expiries only move later, and a new
+        # table expires after every existing one, so get_timer/handle_timer need no scan
+        # until this passes.
+        self._expiry_floor = math.inf
         self._seq = 0
         self._events: list[RangingEvent] = []
         self.counters = _Counters()
@@ -287,7 +293,7 @@ class SwarmRanging:
         if self.config.selection is Selection.BUS_BOARDING:
             order: Iterable[NeighborTable] = sorted(tables.values(), key=_urgency)
         else:
-            order = [tables[a] for a in self._addresses]
+            order = map(tables.__getitem__, self._addresses)  # lazy: stops at the limit
         for table in order:
             if len(units) >= limit:
                 break
@@ -363,10 +369,12 @@ class SwarmRanging:
             gap = now - last_rx
             if gap > 0:
                 table.period += 0.2 * (gap - table.period)
-        table.expiry = now + self.config.hold_time_s
+        table.expiry = expiry = now + self.config.hold_time_s
+        if expiry < self._expiry_floor:
+            self._expiry_floor = expiry
         table.received += 1
         counters.processed += 1
-        result = table.on_message(msg, rx_ts, now, self.address, self._lookup_tx, self._unwrap)
+        result = table.on_message(msg, rx_ts, now, self.address, self._lookup_tx, self._unwrap_seq)
         if result is not None:
             table.ranged += 1
             counters.distances += 1
@@ -377,16 +385,17 @@ class SwarmRanging:
     # -- inputs: timer ----------------------------------------------------------------------------
 
     def get_timer(self) -> float | None:
-        """The earliest neighbour expiry, or None without neighbours."""
-        if not self._tables:
-            return None
-        return min(t.expiry for t in self._tables.values())
+        """When to call :meth:`handle_timer` next (no later than the earliest expiry)."""
+        return None if not self._tables else self._expiry_floor
 
     def handle_timer(self, now: float) -> None:
         """Expire every neighbour silent for the hold time."""
+        if now < self._expiry_floor:
+            return
         for peer in [a for a, t in self._tables.items() if t.expiry <= now]:
             self._remove_table(peer)
             self._events.append(NeighborExpired(now, peer))
+        self._expiry_floor = min((t.expiry for t in self._tables.values()), default=math.inf)
 
     # -- internals --------------------------------------------------------------------------------
 
