@@ -201,7 +201,7 @@ class ChannelConfig:
     #: lock only adds sparse pulse interference and does not destroy it (see docs/medium.md).
     collision_model: Literal["overlap", "preamble"] = "preamble"
     #: Capture threshold in dB; None = no capture (the overlap rule alone decides).
-    capture_db: float | None = None
+    capture_db: float | None = 3.0
     #: Log-distance path loss exponent (2 = free space).
     path_loss_exponent: float = 2.0
     #: Transmit power, dBm (-41.3 dBm/MHz over ~500 MHz). Only power differences matter here.
