@@ -234,6 +234,8 @@ def bench_swarm(
     to the routers in turn (node a to router (a - 1) mod ``routers``); the world and the
     bench's subscriber use router 1. All of it still runs on this host.
     """
+    if nodes < 1 or routers < 1:
+        raise ValueError(f"need nodes >= 1 and routers >= 1, got {nodes} and {routers}")
     endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in range(routers)]
     endpoint = endpoints[0]
     router_names = ["router"] + [f"router{k}" for k in range(2, routers + 1)]
@@ -303,8 +305,9 @@ def bench_swarm(
         with lock:
             ranges1 = ranges[0]
         after = _status(session, swarm, nodes)
-    except RuntimeError as exc:
-        return dataclasses.replace(zero, error=str(exc))
+        crashed = procs.dead()
+    except Exception as exc:  # a failed size is a row with its error, not the end of a series
+        return dataclasses.replace(zero, error=f"{type(exc).__name__}: {exc}")
     finally:
         for entity in entities:
             entity.undeclare()
@@ -318,6 +321,8 @@ def bench_swarm(
     window = t1 - t0
     if len(before) < nodes or len(after) < nodes:
         error = f"status from {len(before)} / {len(after)} of {nodes} nodes"
+    if crashed:
+        error = f"exited during the window: {', '.join(crashed)}"
     if procs.dead() != list(procs.procs) and error is None:
         error = "a process did not stop"
 
