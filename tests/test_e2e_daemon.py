@@ -175,6 +175,8 @@ def test_payloads_validate_against_the_published_schemas(swarm: Swarm) -> None:
 
 
 def test_status_queryable_answers(swarm: Swarm) -> None:
+    # Query once node 3 has been transmitting (its health says so), not just alive.
+    assert swarm.wait(lambda: swarm.health.get(3, {}).get("frames_sent", 0) > 0, 10.0)
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"client"')
     cfg.insert_json5("connect/endpoints", json.dumps([swarm.endpoint]))
