@@ -5,7 +5,8 @@ sans-I/O :class:`~swarmd.estimation.localizer.RelativeLocalizer`. The runtime
 hands it
 
 * its backend's sensor events (:data:`~swarmd.backends.base.SensorEvent`: our
-  own odometry; with a radio that ranges by itself, its distances),
+  own odometry; with a radio that ranges by itself, its distances and the
+  state blocks of the neighbours' messages, which then never reach the host),
 * every neighbour's decoded message (their state blocks are their odometry),
 * the ranging core's events (distances are fused, expired neighbours dropped),
 
@@ -29,7 +30,7 @@ from collections.abc import Callable
 from typing import Final
 
 from swarmd.api import RangePayload, RelposeEntry, RelposePayload
-from swarmd.backends.base import Odometry, OnboardDistance, SensorEvent
+from swarmd.backends.base import NeighborState, Odometry, OnboardDistance, SensorEvent
 from swarmd.config import EstimationSection
 from swarmd.estimation.events import DistanceRejected, PoseUpdated, TrackDropped
 from swarmd.estimation.localizer import RelativeLocalizer
@@ -39,7 +40,10 @@ from swarmd.mac.message import RangingMessage, SenderState
 __all__ = ["NodeEstimation"]
 
 #: Counter names, pre-registered so that a status reader sees zeros.
-_COUNTERS: Final = ("odometry", "fused", "onboard_distances", "tracks_started", "tracks_dropped")
+_COUNTERS: Final = (
+    "odometry", "fused", "onboard_distances", "neighbor_states", "tracks_started",
+    "tracks_dropped",
+)  # fmt: skip
 
 
 class NodeEstimation:
@@ -72,7 +76,19 @@ class NodeEstimation:
             if self.localizer is not None:
                 self.localizer.odometry(event.sender_state(), now)
             return None
+        if isinstance(event, NeighborState):
+            self._neighbor_state(event, now)
+            return None
         return self._onboard(event, now)
+
+    def _neighbor_state(self, event: NeighborState, now: float) -> None:
+        """A neighbour's state the radio received: the same input as its message's state block."""
+        if not event.fresh:
+            return  # the log repeats the latest state: holding it again adds nothing
+        self.counters["neighbor_states"] += 1
+        if self.localizer is not None:
+            started = self.localizer.peer_odometry(event.peer, event.state, now)
+            self.counters["tracks_started"] += len(started)
 
     def _onboard(self, event: OnboardDistance, now: float) -> RangePayload | None:
         if not event.fresh:

@@ -108,7 +108,27 @@ class OnboardDistance(NamedTuple):
     cf_time_ms: int
 
 
-SensorEvent = Odometry | OnboardDistance
+class NeighborState(NamedTuple):
+    """A neighbour's shared state, as the radio's own ranging received it (Crazyflie onboard mode).
+
+    In onboard mode the neighbours' ranging messages stay on the Crazyflie; their
+    state blocks (seed 001's velocity, yaw rate and height) reach the host only as
+    log variables, and this is one peer's sample of them.
+    """
+
+    #: When the sample arrived, s on the receiving loop's monotonic clock.
+    t: float
+    peer: int
+    #: The neighbour's velocity (its own horizontal frame), yaw rate and height.
+    state: SenderState
+    #: True when a value differs from the previous sample of this peer: a new message's
+    #: state. An unchanged sample is a repeat of the latest (or a new state equal to it).
+    fresh: bool
+    #: The firmware's log timestamp (ms since boot, 24 bits).
+    cf_time_ms: int
+
+
+SensorEvent = Odometry | OnboardDistance | NeighborState
 """What a backend knows besides frames; on its optional ``sensor_events`` queue."""
 
 
@@ -128,7 +148,7 @@ def ranges_onboard(backend: object) -> bool:
 
     Such a backend (a Crazyflie in ``mode = "onboard"``) says so with an attribute
     ``ranges_onboard = True`` and reports its distances as :class:`OnboardDistance`
-    on ``sensor_events``.
+    and its neighbours' shared states as :class:`NeighborState` on ``sensor_events``.
     """
     return getattr(backend, "ranges_onboard", False) is True
 

@@ -11,8 +11,11 @@ Two modes (``backends.crazyflie.mode``), both specified in ``docs/crazyflie-prot
   :class:`TxDone` / :class:`RxFrame` events.
 * **onboard**: the Crazyflie's firmware ranges by itself (the reference SRv2)
   and the backend only reads its distance log variables, as
-  :class:`~swarmd.backends.crtp_frames.OnboardDistance` events. The backend
-  transmits nothing (:meth:`transmit` answers ``"onboard-mode"``).
+  :class:`~swarmd.backends.crtp_frames.OnboardDistance` events, and the state
+  blocks of the neighbours' messages the firmware received, as
+  :class:`~swarmd.backends.crtp_frames.NeighborState` events (what the relative
+  EKF needs of each neighbour). The backend transmits nothing (:meth:`transmit`
+  answers ``"onboard-mode"``).
 
 In both modes an odometry log block (velocity, yaw rate, height) arrives as
 :class:`~swarmd.backends.crtp_frames.Odometry` events and as
@@ -54,7 +57,14 @@ import time
 from collections.abc import Callable
 from typing import Any, Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+)
 
 from swarmd.backends.base import (
     BackendEvent,
@@ -70,7 +80,9 @@ from swarmd.backends.base import (
 from swarmd.backends.crtp_frames import (
     APP_PROTOCOL_VERSION,
     DEFAULT_DISTANCE_VARIABLE,
+    DEFAULT_NEIGHBOR_VARIABLE,
     MAX_TX_FRAME,
+    NEIGHBORS_PER_BLOCK,
     ODOMETRY_VARIABLES,
     ErrorMsg,
     Fragmenter,
@@ -79,6 +91,7 @@ from swarmd.backends.crtp_frames import (
     HelloReply,
     HostHeartbeat,
     LinkDecodeError,
+    NeighborStates,
     OnboardDistances,
     Reassembler,
     RxMsg,
@@ -99,6 +112,10 @@ _TS_MASK: Final = (1 << 40) - 1
 _DISTANCES_PER_BLOCK: Final = 13
 _ODOMETRY_BLOCK: Final = "swarmd-odometry"
 _DISTANCE_BLOCK: Final = "swarmd-distances-{}"
+_NEIGHBOR_BLOCK: Final = "swarmd-neighbors-{}"
+#: The firmware's log limits (``LOG_MAX_BLOCKS``, ``LOG_MAX_OPS``: variables in all blocks).
+_MAX_LOG_BLOCKS: Final = 16
+_MAX_LOG_VARIABLES: Final = 128
 
 
 class CrazyflieConfig(BaseModel):
@@ -116,11 +133,19 @@ class CrazyflieConfig(BaseModel):
     odometry: bool = True
     #: Odometry log period, ms (a multiple of 10, the firmware's unit).
     odometry_period_ms: int = Field(20, ge=10, le=2540)
-    #: Onboard mode: the peers whose distances are logged, and the variable name pattern.
+    #: Onboard mode: also read the neighbours' shared states (velocity, yaw rate, height
+    #: from their messages' state blocks), which the relative EKF needs; firmware without
+    #: the ``neighbor`` log variables needs False (distances only, no estimation).
+    onboard_states: bool = True
+    #: Onboard mode: the peers whose distances (and states) are logged, and the distance
+    #: variable name pattern.
     onboard_peers: list[int] = Field(default_factory=lambda: list(range(1, 11)))
     onboard_variable: str = DEFAULT_DISTANCE_VARIABLE
     #: Onboard mode: distance log period, ms.
     onboard_period_ms: int = Field(50, ge=10, le=2540)
+    #: Onboard mode: the neighbour state variable name pattern, and their log period, ms.
+    onboard_state_variable: str = DEFAULT_NEIGHBOR_VARIABLE
+    onboard_state_period_ms: int = Field(50, ge=10, le=2540)
     #: Frames mode: host heartbeat period, s.
     heartbeat_s: float = Field(0.25, gt=0)
     #: No packet at all from the Crazyflie for this long means the link is lost, s.
@@ -143,7 +168,7 @@ class CrazyflieConfig(BaseModel):
     #: Directory for cflib's TOC cache (reconnects skip the TOC download); None: no cache.
     toc_cache_dir: str | None = None
 
-    @field_validator("odometry_period_ms", "onboard_period_ms")
+    @field_validator("odometry_period_ms", "onboard_period_ms", "onboard_state_period_ms")
     @classmethod
     def _tens_of_ms(cls, value: int) -> int:
         if value % 10:
@@ -152,11 +177,19 @@ class CrazyflieConfig(BaseModel):
 
     @field_validator("onboard_peers")
     @classmethod
-    def _peers(cls, peers: list[int]) -> list[int]:
+    def _peers(cls, peers: list[int], info: ValidationInfo) -> list[int]:
         if not peers or len(set(peers)) != len(peers) or not all(1 <= p <= 254 for p in peers):
             raise ValueError("expected distinct addresses 1..254")
-        if len(peers) > 16 * _DISTANCES_PER_BLOCK - 1:
-            raise ValueError("too many peers for the Crazyflie's 16 log blocks")
+        # (odometry and onboard_states are declared above, so they are validated already.)
+        blocks, variables = _log_budget(
+            len(peers), odometry=info.data.get("odometry", True),
+            states=info.data.get("onboard_states", True),
+        )  # fmt: skip
+        if blocks > _MAX_LOG_BLOCKS or variables > _MAX_LOG_VARIABLES:
+            raise ValueError(
+                f"{len(peers)} peers need {blocks} log blocks and {variables} log variables; "
+                f"the Crazyflie has {_MAX_LOG_BLOCKS} and {_MAX_LOG_VARIABLES}"
+            )
         return peers
 
     @field_validator("onboard_variable")
@@ -165,6 +198,26 @@ class CrazyflieConfig(BaseModel):
         if "{peer}" not in template or template.count(".") != 1:
             raise ValueError("expected 'group.name{peer}', e.g. 'Ranging.distTo{peer}'")
         return template
+
+    @field_validator("onboard_state_variable")
+    @classmethod
+    def _state_template(cls, template: str) -> str:
+        if "{peer}" not in template or "{field}" not in template or template.count(".") != 1:
+            raise ValueError("expected 'group.{field}{peer}', e.g. 'neighbor.{field}{peer}'")
+        return template
+
+
+def _log_budget(peers: int, *, odometry: bool, states: bool) -> tuple[int, int]:
+    """Log blocks and variables that onboard mode with ``peers`` peers takes."""
+    blocks = -(-peers // _DISTANCES_PER_BLOCK)
+    variables = peers
+    if odometry:
+        blocks += 1
+        variables += len(ODOMETRY_VARIABLES)
+    if states:
+        blocks += -(-peers // NEIGHBORS_PER_BLOCK)
+        variables += 4 * peers
+    return blocks, variables
 
 
 def parse_config(config: dict[str, Any]) -> CrazyflieConfig:
@@ -359,7 +412,7 @@ class CrazyflieBackend:
         self.swarm = swarm
         self.address = address
         self.events: asyncio.Queue[BackendEvent] = asyncio.Queue()
-        #: Odometry and onboard distances, in order (bounded like ``events``).
+        #: Odometry, onboard distances and neighbour states, in order (bounded like ``events``).
         self.sensor_events: asyncio.Queue[SensorEvent] = asyncio.Queue()
         self.health = BackendHealth()
         #: App heartbeat counters as the Crazyflie last reported them.
@@ -380,6 +433,7 @@ class CrazyflieBackend:
         self._distances = OnboardDistances(
             self.config.onboard_peers, self.config.onboard_variable
         )
+        self._states = NeighborStates(self.config.onboard_peers, self.config.onboard_state_variable)
         self._heartbeat_seq = 0
         self._toc_cache = _MemoryTocCache()
         self._closed = False
@@ -524,11 +578,18 @@ class CrazyflieBackend:
                 chunk = [(n, "int16_t") for n in names[i : i + _DISTANCES_PER_BLOCK]]
                 name = _DISTANCE_BLOCK.format(i // _DISTANCES_PER_BLOCK)
                 blocks.append((name, cfg.onboard_period_ms, chunk))
+            if cfg.onboard_states:
+                for i, names in enumerate(self._states.blocks()):
+                    chunk = [(n, "int16_t") for n in names]
+                    blocks.append((_NEIGHBOR_BLOCK.format(i), cfg.onboard_state_period_ms, chunk))
         for name, period, variables in blocks:
             try:
                 await asyncio.to_thread(link.start_log, name, period, variables)
             except (KeyError, AttributeError) as exc:
-                raise _LinkLost(f"log block {name}: {exc}") from None
+                hint = ""
+                if name.startswith(_NEIGHBOR_BLOCK.format("")):
+                    hint = " (for firmware without neighbour states: onboard_states = false)"
+                raise _LinkLost(f"log block {name}: {exc}{hint}") from None
         if cfg.mode == "frames":
             reply = await self._handshake(link)
             if reply.version != APP_PROTOCOL_VERSION:
@@ -659,11 +720,24 @@ class CrazyflieBackend:
                 od = odometry_from_log(values, t=t, cf_time_ms=cf_time_ms)
                 self._odometry = od
                 self._emit_sensor(od)
+            elif name.startswith(_NEIGHBOR_BLOCK.format("")):
+                for state in self._states.feed(values, t=t, cf_time_ms=cf_time_ms):
+                    self._emit_sensor(state)
+                self._sync_state_rejects()
             else:
                 for distance in self._distances.feed(values, t=t, cf_time_ms=cf_time_ms):
                     self._emit_sensor(distance)
         except (KeyError, TypeError, ValueError):
             self.health.drop("malformed:log-block")
+
+    def _sync_state_rejects(self) -> None:
+        """Fold the neighbour-state decoder's rejections into health ("malformed:<reason>")."""
+        rejected = self._states.rejected
+        if rejected:
+            for reason, n in rejected.items():
+                key = f"malformed:{reason}"
+                self.health.dropped[key] = self.health.dropped.get(key, 0) + n
+            rejected.clear()
 
     # ---------------------------------------------------------------- outputs
 

@@ -13,8 +13,8 @@ the same bytes:
   put back together on the other side with bounded buffers, a timeout for
   incomplete messages and duplicate detection; every packet it cannot use is
   counted by reason;
-* :class:`Odometry`, :class:`OnboardDistance` and their decoders: what the log
-  blocks (port 5, read with cflib) mean for the node.
+* :class:`Odometry`, :class:`OnboardDistance`, :class:`NeighborState` and their
+  decoders: what the log blocks (port 5, read with cflib) mean for the node.
 
 Decoders are strict and raise only :class:`LinkDecodeError` (a ``ValueError``
 with a stable ``reason`` token from :data:`REASONS`); encoders raise a plain
@@ -31,16 +31,21 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import Final
 
-from swarmd.backends.base import Odometry, OnboardDistance
+from swarmd.backends.base import NeighborState, Odometry, OnboardDistance
+from swarmd.mac.message import SenderState
 
 __all__ = [
     "APP_PROTOCOL_VERSION",
     "CHUNK_SIZE",
     "DEFAULT_DISTANCE_VARIABLE",
+    "DEFAULT_NEIGHBOR_VARIABLE",
     "FRAGMENT_HEADER_SIZE",
     "MAX_FRAGMENTS",
     "MAX_MESSAGE_SIZE",
     "MAX_TX_FRAME",
+    "NEIGHBORS_PER_BLOCK",
+    "NEIGHBOR_FIELDS",
+    "NO_VALUE",
     "ODOMETRY_VARIABLES",
     "PACKET_MTU",
     "REASONS",
@@ -54,6 +59,8 @@ __all__ = [
     "HostHeartbeat",
     "LinkDecodeError",
     "MsgType",
+    "NeighborState",
+    "NeighborStates",
     "Odometry",
     "OnboardDistance",
     "OnboardDistances",
@@ -64,6 +71,7 @@ __all__ = [
     "TxStatus",
     "decode_message",
     "encode_message",
+    "encode_neighbor_state",
     "odometry_from_log",
 ]
 
@@ -633,3 +641,104 @@ class OnboardDistances:
             last[peer] = cm
             out.append(OnboardDistance(t, peer, cm / 100, fresh, cf_time_ms))
         return out
+
+
+#: The neighbours' shared states in onboard mode: ``neighbor.<field><peer>``, int16 each
+#: (see :data:`NEIGHBOR_FIELDS`), :data:`NO_VALUE` before the peer's first state block.
+DEFAULT_NEIGHBOR_VARIABLE: Final = "neighbor.{field}{peer}"
+#: Per peer, in log-block order: vx, vy (mm/s), yaw rate (mrad/s), height (mm).
+NEIGHBOR_FIELDS: Final = ("vx", "vy", "gz", "h")
+#: The int16 meaning "no state from this peer" (never heard, or expired).
+NO_VALUE: Final = -32768
+#: Peers per log block: 4 int16 are 8 bytes, 3 peers are 24 of a block's 26. A peer's four
+#: values always share a block, so that one sample holds one message's state.
+NEIGHBORS_PER_BLOCK: Final = 3
+_NEIGHBOR_SCALE: Final = 1000
+
+
+def encode_neighbor_state(state: SenderState | None) -> tuple[int, int, int, int]:
+    """The four log values of a neighbour's state (saturated to ±32767); NO_VALUE if None.
+
+    What the firmware app stores when a ranging message with a state block arrives.
+    """
+    if state is None:
+        return (NO_VALUE, NO_VALUE, NO_VALUE, NO_VALUE)
+    values = (state.vx, state.vy, state.yaw_rate, state.height)
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"a neighbour state must be finite, got {state!r}")
+    vx, vy, gz, h = (max(-32767, min(32767, round(v * _NEIGHBOR_SCALE))) for v in values)
+    return (vx, vy, gz, h)
+
+
+class NeighborStates:
+    """Turns samples of the neighbour state log variables into :class:`NeighborState` events.
+
+    Strict: a peer whose four values are all :data:`NO_VALUE` has no state (nothing is
+    emitted); one with only some of them, a value that is not an int16, or some of
+    its variables missing from a sample is malformed and counted in :attr:`rejected`
+    by reason (``neighbor-state-partial``, ``neighbor-state-value``,
+    ``neighbor-state-incomplete``); :meth:`feed` never raises.
+    """
+
+    __slots__ = ("_last", "_names", "_peers", "rejected")
+
+    def __init__(self, peers: list[int], template: str = DEFAULT_NEIGHBOR_VARIABLE) -> None:
+        self._peers = list(peers)
+        #: Peer -> its variable names, in NEIGHBOR_FIELDS order.
+        self._names = {
+            p: tuple(template.format(field=f, peer=p) for f in NEIGHBOR_FIELDS) for p in peers
+        }
+        self._last: dict[int, tuple[int, ...]] = {}
+        self.rejected: dict[str, int] = {}
+
+    @property
+    def variables(self) -> list[str]:
+        """Every variable, peer by peer."""
+        return [name for p in self._peers for name in self._names[p]]
+
+    def blocks(self) -> list[list[str]]:
+        """The variables cut into log blocks of :data:`NEIGHBORS_PER_BLOCK` whole peers."""
+        per = NEIGHBORS_PER_BLOCK
+        peers = self._peers
+        return [
+            [name for p in peers[i : i + per] for name in self._names[p]]
+            for i in range(0, len(peers), per)
+        ]
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def feed(
+        self, values: Mapping[str, float], *, t: float, cf_time_ms: int
+    ) -> list[NeighborState]:
+        """Events for the peers with a state in one sample (``fresh``: changed since the last)."""
+        out: list[NeighborState] = []
+        for peer, names in self._names.items():
+            present = [values[n] for n in names if n in values]
+            if not present:
+                continue
+            if len(present) != len(names):
+                self._reject("neighbor-state-incomplete")
+                continue
+            if not all(_is_i16(v) for v in present):
+                self._reject("neighbor-state-value")
+                continue
+            raw = tuple(int(v) for v in present)
+            missing = raw.count(NO_VALUE)
+            if missing:
+                if missing != len(raw):
+                    self._reject("neighbor-state-partial")
+                self._last.pop(peer, None)  # none (again): the next state is news
+                continue
+            fresh = self._last.get(peer) != raw
+            self._last[peer] = raw
+            vx, vy, gz, h = (v / _NEIGHBOR_SCALE for v in raw)
+            out.append(NeighborState(t, peer, SenderState(vx, vy, gz, h), fresh, cf_time_ms))
+        return out
+
+
+def _is_i16(value: object) -> bool:
+    """An integral value in int16 range (bool is not a value)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    return (isinstance(value, int) or value.is_integer()) and -32768 <= value <= 32767

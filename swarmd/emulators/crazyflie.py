@@ -23,7 +23,10 @@ or a constant (:class:`Odometry` values given at start).
 distances of the fake's own ranging: it then plays the reference firmware
 ranging by itself, running swarmd's SRv2 core over its radio every
 ``onboard_period_s`` (with swarmd's native wire format, so it ranges with
-virtual nodes; a real Crazyflie would speak the firmware's format).
+virtual nodes; a real Crazyflie would speak the firmware's format). Its messages
+carry its odometry as their state block, and ``neighbor.vx/vy/gz/h<peer>``
+(int16 mm/s, mrad/s, mm; -32768 = none) hold the state block of each
+neighbour's latest message, back to none when the neighbour expires.
 
 Faults (:class:`Faults`, for tests): drop a fraction of the data packets (app
 channel and log data, each direction; connection set-up is never dropped:
@@ -58,6 +61,7 @@ from swarmd.backends.base import (
     TxDone,
     sensor_events,
 )
+from swarmd.mac.message import SenderState
 from swarmd.sim.clock import TICKS_PER_S
 
 __all__ = ["FakeCrazyflie", "Faults", "run_fake_crazyflie"]
@@ -79,6 +83,8 @@ _LOG_INT16, _LOG_FLOAT, _LOG_UINT8 = 5, 7, 1
 _PARAM_UINT8_RO: Final = 0x08 | 0x40
 _MAX_BLOCK_BYTES: Final = 26
 _MAX_BLOCKS: Final = 16
+#: Variables in all blocks together (the firmware's LOG_MAX_OPS).
+_MAX_OPS: Final = 128
 _ENOENT, _E2BIG, _ENOEXEC, _EEXIST = 2, 7, 8, 17
 
 _TX_STATUS: Final = {
@@ -132,9 +138,17 @@ class _Motion:
         self._last: tuple[float, tuple[float, float, float]] | None = None
         #: Odometry came from the radio: truth is not differenced any more.
         self.measured = False
+        #: Anything known of the motion (constants, the radio's odometry, the world's truth).
+        self.known = constant is not None
+
+    def sender_state(self) -> SenderState | None:
+        """The state block of the fake's own messages (onboard mode); None if nothing is known."""
+        if not self.known:
+            return None
+        return SenderState(self.vx, self.vy, self.yaw_rate, self.height)
 
     def on_odometry(self, odometry: Odometry) -> None:
-        self.measured = True
+        self.measured = self.known = True
         self.vx, self.vy = odometry.vx, odometry.vy
         self.yaw_rate, self.height = odometry.yaw_rate, odometry.height
 
@@ -151,6 +165,7 @@ class _Motion:
             if dt > 1e-3:
                 self.vx, self.vy = (x - x0) / dt, (y - y0) / dt
         self.height = z
+        self.known = True
         self._last = (t, (x, y, z))
 
 
@@ -186,6 +201,8 @@ class FakeCrazyflie:
         self.motion = _Motion(address, odometry)
         #: Onboard distances, cm (-1: none yet), as the reference firmware keeps them.
         self.distances_cm: dict[int, int] = dict.fromkeys(peers, -1)
+        #: Onboard: the state block of each neighbour's latest message (None: none, or expired).
+        self.neighbor_states: dict[int, SenderState | None] = dict.fromkeys(peers)
         #: Packets seen, sent and dropped, by kind (for tests and the CLI's summary).
         self.counters: dict[str, int] = {}
         self._variables = self._log_toc()
@@ -333,10 +350,17 @@ class FakeCrazyflie:
         ]
         for peer in self.distances_cm:
             variables.append(_Var("Ranging", f"distTo{peer}", _LOG_INT16, self._distance(peer)))
+        for peer in self.neighbor_states:
+            for i, name in enumerate(crtp.NEIGHBOR_FIELDS):
+                variables.append(_Var("neighbor", f"{name}{peer}", _LOG_INT16,
+                                      self._neighbor_value(peer, i)))  # fmt: skip
         return variables
 
     def _distance(self, peer: int) -> Callable[[], float]:
         return lambda: self.distances_cm[peer]
+
+    def _neighbor_value(self, peer: int, index: int) -> Callable[[], float]:
+        return lambda: crtp.encode_neighbor_state(self.neighbor_states[peer])[index]
 
     @staticmethod
     def _toc_crc(entries: list[bytes]) -> int:
@@ -406,6 +430,9 @@ class FakeCrazyflie:
             new = _Block(items=(block.items if block else []) + items)
             if new.size() > _MAX_BLOCK_BYTES:
                 reply(_E2BIG)
+                return
+            if sum(len(b.items) for b in self._blocks.values()) + len(items) > _MAX_OPS:
+                reply(12)  # ENOMEM: the firmware's pool of log operations is used up
                 return
             if block is not None and block.timer is not None:
                 new.timer = block.timer
@@ -540,8 +567,7 @@ class FakeCrazyflie:
             elif isinstance(event, RxFrame):
                 self._count("uwb-rx")
                 if self._core is not None:
-                    self._core.receive_frame(event.data, event.rx_ts, time.monotonic())
-                    self._drain_core()
+                    self._onboard_rx(event)
                 elif self._session:
                     q = event.quality
                     self._send_app(crtp.RxMsg(event.rx_ts, event.data, q.rx_power_dbm,
@@ -570,12 +596,27 @@ class FakeCrazyflie:
                 continue
             now = time.monotonic()
             core.handle_timer(now)
-            msg = core.build_message(now)
+            msg = core.build_message(now, state=self.motion.sender_state())
             handle = self.radio.transmit(wire.encode(msg))
             self._core_pending[handle] = msg.seq
             if len(self._core_pending) > 64:
                 del self._core_pending[next(iter(self._core_pending))]
             self._drain_core()
+
+    def _onboard_rx(self, event: RxFrame) -> None:
+        """A neighbour's frame: ranged, and its state block kept for the ``neighbor`` log."""
+        from swarmd.mac import wire
+
+        now = time.monotonic()
+        try:
+            msg = wire.decode(event.data)
+        except wire.DecodeError as exc:
+            self._core.refuse_frame(now, f"malformed:{exc.reason}")
+            return
+        self._core.receive(msg, event.rx_ts, now)
+        if msg.state is not None and msg.src != self.address and msg.src in self.neighbor_states:
+            self.neighbor_states[msg.src] = msg.state
+        self._drain_core()
 
     def _onboard_tx_done(self, event: TxDone) -> None:
         seq = self._core_pending.pop(event.handle, None)
@@ -584,13 +625,15 @@ class FakeCrazyflie:
             self._drain_core()
 
     def _drain_core(self) -> None:
-        from swarmd.mac.events import DistanceMeasured
+        from swarmd.mac.events import DistanceMeasured, NeighborExpired
 
         for event in self._core.events():
             if isinstance(event, DistanceMeasured) and event.peer in self.distances_cm:
                 cm = int(event.distance_m * 100)  # the firmware truncates to cm
                 if 0 < cm <= 1000:  # and keeps only plausible values
                     self.distances_cm[event.peer] = cm
+            elif isinstance(event, NeighborExpired) and event.peer in self.neighbor_states:
+                self.neighbor_states[event.peer] = None  # a stale state is worse than none
 
 
 class _Protocol(asyncio.DatagramProtocol):

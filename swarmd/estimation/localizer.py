@@ -6,7 +6,9 @@ both run. It is driven by
 * :meth:`~RelativeLocalizer.odometry` -- our own velocity, yaw rate and height
   (a :class:`~swarmd.mac.message.SenderState`) from the backend, at its own rate;
 * :meth:`~RelativeLocalizer.receive` -- a neighbour's ranging message: its state
-  block is that neighbour's odometry;
+  block is that neighbour's odometry (:meth:`~RelativeLocalizer.peer_odometry`, which
+  also takes a state that reached us another way, e.g. from a radio that ranges
+  by itself and logs its neighbours' states);
 * :meth:`~RelativeLocalizer.handle_event` -- the ranging core's events
   (:class:`~swarmd.mac.events.DistanceMeasured` is fused,
   :class:`~swarmd.mac.events.NeighborExpired` drops the neighbour);
@@ -187,24 +189,27 @@ class RelativeLocalizer:
 
     def receive(self, msg: RangingMessage, now: float) -> list[EstimationEvent]:
         """A neighbour's message: its state block (if any) is its odometry at ``now``."""
-        state = msg.state
-        if state is None:
+        if msg.state is None:
             return []
-        track = self._tracks.get(msg.src)
+        return self.peer_odometry(msg.src, msg.state, now)
+
+    def peer_odometry(self, peer: int, state: SenderState, now: float) -> list[EstimationEvent]:
+        """``peer``'s shared velocity, yaw rate and height at ``now``; its filter starts here."""
+        track = self._tracks.get(peer)
         out: list[EstimationEvent] = []
         if track is None:
             if len(self._tracks) >= self.config.max_tracks:
                 return out
-            prior = self._priors.get(msg.src)
+            prior = self._priors.get(peer)
             if prior is None:
-                ekf = RelativeEKF(msg.src, now, self.config.ekf)
+                ekf = RelativeEKF(peer, now, self.config.ekf)
             else:
                 vx, vy, vyaw = self.config.prior_variances
                 cov = Covariance3(vx, 0.0, 0.0, vy, 0.0, vyaw)
-                ekf = RelativeEKF(msg.src, now, self.config.ekf, x=prior[0], y=prior[1],
+                ekf = RelativeEKF(peer, now, self.config.ekf, x=prior[0], y=prior[1],
                                   yaw=prior[2], cov=cov)  # fmt: skip
-            track = self._tracks[msg.src] = _Track(ekf, state, now)
-            out.append(TrackStarted(now, msg.src))
+            track = self._tracks[peer] = _Track(ekf, state, now)
+            out.append(TrackStarted(now, peer))
         else:
             track.ekf.predict(track.inputs, now)
             track.state = state

@@ -28,9 +28,10 @@ from swarmd.backends.base import (
     load_backend,
 )
 from swarmd.backends.crazyflie import CrazyflieBackend
-from swarmd.backends.crtp_frames import Odometry, OnboardDistance
+from swarmd.backends.crtp_frames import NeighborState, Odometry, OnboardDistance
 from swarmd.emulators.crazyflie import FakeCrazyflie, Faults
 from swarmd.emulators.dw3000 import LoopbackRadio
+from swarmd.mac.message import SenderState
 
 #: Fast supervision, so link loss and reconnects fit in a test on a loaded machine.
 FAST = {
@@ -81,10 +82,18 @@ def test_registry_and_config_errors_name_the_field() -> None:
         ({"odometry_period_ms": 15}, "odometry_period_ms"),
         ({"onboard_peers": [1, 1]}, "onboard_peers"),
         ({"onboard_variable": "Ranging.dist"}, "onboard_variable"),
+        ({"onboard_state_variable": "neighbor.vx{peer}"}, "onboard_state_variable"),
+        ({"onboard_state_period_ms": 5}, "onboard_state_period_ms"),
+        # 25 peers with states: 5 + 25 + 100 log variables, beyond the firmware's 128.
+        ({"onboard_peers": list(range(1, 26))}, "onboard_peers"),
         ({"colour": 1}, "colour"),
     ]:
         with pytest.raises(ValueError, match=rf"^backends\.crazyflie\.{field}: "):
             CrazyflieBackend(bad, swarm="t", address=1)
+    many = CrazyflieBackend({"onboard_peers": list(range(1, 25))}, swarm="t", address=1)
+    assert len(many.config.onboard_peers) == 24  # 125 variables in 11 blocks: fits
+    no_states = {"onboard_peers": list(range(1, 101)), "onboard_states": False}
+    assert CrazyflieBackend(no_states, swarm="t", address=1).config.onboard_states is False
     b = CrazyflieBackend({}, swarm="t", address=1)
     assert b.config.uri.startswith("radio://") and b.health.state is BackendState.CONNECTING
 
@@ -135,6 +144,53 @@ async def test_onboard_mode_reads_distances_and_does_not_transmit() -> None:
         assert (d.distance_m, d.fresh) == (0.99, True)
         handle = backend.transmit(b"frame")
         assert await next_event(backend.events, TxDone) == TxDone(handle, None, "onboard-mode")
+
+
+async def test_onboard_mode_reads_the_neighbours_states() -> None:
+    async with linked(mode="onboard", onboard_peers=[1, 2, 7], onboard_period_ms=50,
+                      onboard_state_period_ms=20, odometry=False) as (fake, backend):  # fmt: skip
+        fake.neighbor_states[2] = SenderState(0.5, -0.25, 0.3, 1.2)
+        s = await next_event(backend.sensor_events, NeighborState)
+        assert (s.peer, s.state, s.fresh) == (2, SenderState(0.5, -0.25, 0.3, 1.2), True)
+        s = await next_event(backend.sensor_events, NeighborState)
+        assert (s.peer, s.fresh) == (2, False)  # the log repeats it: not a new state
+        fake.neighbor_states[7] = SenderState(-1.0, 0.0, -0.5, 0.75)
+        s = await next_event(backend.sensor_events, NeighborState)
+        while s.peer != 7:
+            assert (s.peer, s.fresh) == (2, False)
+            s = await next_event(backend.sensor_events, NeighborState)
+        assert (s.state, s.fresh) == (SenderState(-1.0, 0.0, -0.5, 0.75), True)
+        # Peer 1 never had a state; peer 2 expires on the Crazyflie: no events for either.
+        fake.neighbor_states[2] = None
+        await asyncio.sleep(0.1)
+        _drain(backend.sensor_events)  # samples from before the change
+        await asyncio.sleep(0.2)
+        seen = {e.peer for e in _drain(backend.sensor_events) if isinstance(e, NeighborState)}
+        assert seen == {7}
+        assert not any(k.startswith("malformed") for k in backend.health.dropped)
+
+
+def _drain(queue: asyncio.Queue[Any]) -> list[Any]:
+    out = []
+    while not queue.empty():
+        out.append(queue.get_nowait())
+    return out
+
+
+async def test_firmware_without_neighbour_states_is_named_with_the_way_out() -> None:
+    fake = FakeCrazyflie(LoopbackRadio(), address=3, port=0)
+    uri = await fake.start()
+    backend = CrazyflieBackend({"uri": uri, **FAST, "mode": "onboard", "onboard_peers": [2],
+                                "onboard_state_variable": "swarm.{field}{peer}"},
+                               swarm="t", address=3)  # fmt: skip
+    try:
+        await backend.start()
+        down = await next_event(backend.events, StateChanged, timeout=10.0)
+        assert down.state is BackendState.DOWN
+        assert "swarm.vx2" in down.detail and "onboard_states = false" in down.detail
+    finally:
+        await backend.close()
+        await fake.close()
 
 
 async def test_unknown_log_variable_is_a_clear_error() -> None:

@@ -22,7 +22,10 @@ from swarmd.backends.crtp_frames import (
     Hello,
     HelloReply,
     HostHeartbeat,
+    NEIGHBORS_PER_BLOCK,
+    NO_VALUE,
     LinkDecodeError,
+    NeighborStates,
     OnboardDistances,
     Reassembler,
     RxMsg,
@@ -31,8 +34,10 @@ from swarmd.backends.crtp_frames import (
     TxStatus,
     decode_message,
     encode_message,
+    encode_neighbor_state,
     odometry_from_log,
 )
+from swarmd.mac.message import SenderState
 
 TS = st.integers(0, (1 << 40) - 1)
 U16 = st.integers(0, 0xFFFF)
@@ -278,6 +283,82 @@ def test_onboard_distances_skip_missing_values_and_flag_new_ones() -> None:
     again = d.feed({"Ranging.distTo1": 123, "Ranging.distTo3": 250}, t=1.1, cf_time_ms=20)
     assert [(e.peer, e.distance_m, e.fresh) for e in again] == [(1, 1.23, False), (3, 2.5, True)]
     assert d.feed({"Other.var": 5}, t=1.2, cf_time_ms=30) == []
+
+
+def _sample(peer: int, raw: tuple[int, int, int, int]) -> dict[str, float]:
+    return {f"neighbor.{f}{peer}": v for f, v in zip(("vx", "vy", "gz", "h"), raw, strict=True)}
+
+
+def test_neighbor_state_variables_fill_blocks_of_three_whole_peers() -> None:
+    n = NeighborStates(list(range(1, 11)))
+    blocks = n.blocks()
+    assert NEIGHBORS_PER_BLOCK == 3 and [len(b) for b in blocks] == [12, 12, 12, 4]
+    assert blocks[0][:4] == ["neighbor.vx1", "neighbor.vy1", "neighbor.gz1", "neighbor.h1"]
+    assert all(2 * len(b) <= 26 for b in blocks)  # int16 each, the firmware's 26-byte limit
+    assert n.variables == [name for b in blocks for name in b]
+    other = NeighborStates([7], "swarm.{field}_{peer}")
+    assert other.variables == ["swarm.vx_7", "swarm.vy_7", "swarm.gz_7", "swarm.h_7"]
+
+
+def test_neighbor_state_units_none_and_saturation() -> None:
+    # mm/s, mm/s, mrad/s, mm; the firmware app stores these from the message's state block.
+    assert encode_neighbor_state(SenderState(0.5, -0.25, 0.3, 1.2)) == (500, -250, 300, 1200)
+    assert encode_neighbor_state(None) == (NO_VALUE,) * 4
+    # -32768 means "none", so saturation stops one short of it.
+    assert encode_neighbor_state(SenderState(-40.0, 40.0, -50.0, 0.0)) == (-32767, 32767,
+                                                                          -32767, 0)  # fmt: skip
+    with pytest.raises(ValueError):
+        encode_neighbor_state(SenderState(math.nan, 0.0, 0.0, 0.0))
+
+
+def test_neighbor_states_skip_none_flag_repeats_and_reject_partial_ones() -> None:
+    n = NeighborStates([1, 2, 3])
+    values = _sample(1, (500, -250, 300, 1200)) | _sample(2, (NO_VALUE,) * 4)
+    first = n.feed(values, t=1.0, cf_time_ms=10)
+    assert [(e.peer, e.state, e.fresh, e.cf_time_ms) for e in first] == [
+        (1, SenderState(0.5, -0.25, 0.3, 1.2), True, 10)
+    ]
+    again = n.feed(values | _sample(3, (1, 2, 3, 4)), t=1.1, cf_time_ms=20)
+    assert [(e.peer, e.fresh) for e in again] == [(1, False), (3, True)]  # 1 is a repeat
+    changed = n.feed(_sample(1, (501, -250, 300, 1200)), t=1.2, cf_time_ms=30)
+    assert [(e.peer, e.fresh) for e in changed] == [(1, True)]
+    # Peer 1 expires on the Crazyflie (none), then the same state again is news.
+    assert n.feed(_sample(1, (NO_VALUE,) * 4), t=1.3, cf_time_ms=40) == []
+    back = n.feed(_sample(1, (501, -250, 300, 1200)), t=1.4, cf_time_ms=50)
+    assert [(e.peer, e.fresh) for e in back] == [(1, True)]
+    assert n.rejected == {}
+    partial = _sample(2, (100, NO_VALUE, 0, 1000))
+    incomplete = {"neighbor.vx3": 1.0, "neighbor.vy3": 2.0}
+    not_int = _sample(1, (1, 2, 3, 4)) | {"neighbor.h1": 0.5}
+    assert n.feed(partial | incomplete | not_int, t=1.5, cf_time_ms=60) == []
+    assert n.rejected == {"neighbor-state-partial": 1, "neighbor-state-incomplete": 1,
+                          "neighbor-state-value": 1}  # fmt: skip
+
+
+I16 = st.integers(-32768, 32767)
+
+
+@given(st.dictionaries(
+    st.sampled_from([f"neighbor.{f}{p}" for p in (1, 2) for f in ("vx", "vy", "gz", "h")]
+                    + ["Ranging.distTo1"]),
+    st.one_of(I16, st.floats(allow_nan=True), st.booleans()),
+))  # fmt: skip
+@settings(max_examples=300)
+def test_neighbor_state_decoder_never_raises_and_emits_only_whole_states(
+    values: dict[str, float],
+) -> None:
+    n = NeighborStates([1, 2])
+    events = n.feed(values, t=0.0, cf_time_ms=0)
+    for e in events:
+        raw = [values[f"neighbor.{f}{e.peer}"] for f in ("vx", "vy", "gz", "h")]
+        assert NO_VALUE not in raw and encode_neighbor_state(e.state) == tuple(raw)
+    assert len(events) + sum(n.rejected.values()) <= 2
+
+
+@given(st.tuples(I16, I16, I16, I16).filter(lambda raw: NO_VALUE not in raw))
+def test_neighbor_state_log_values_round_trip(raw: tuple[int, int, int, int]) -> None:
+    (event,) = NeighborStates([4]).feed(_sample(4, raw), t=0.0, cf_time_ms=0)
+    assert encode_neighbor_state(event.state) == raw
 
 
 def test_a_fast_link_reusing_ids_is_not_taken_for_duplicates() -> None:

@@ -153,3 +153,22 @@ def test_the_shared_state_is_the_mean_odometry_since_the_last_message() -> None:
 def test_bad_config_is_refused(kwargs: dict[str, object]) -> None:
     with pytest.raises(ValueError):
         LocalizerConfig(**kwargs)  # type: ignore[arg-type]
+
+
+def test_a_state_from_elsewhere_is_the_same_input_as_a_message_state_block() -> None:
+    """A radio that ranges by itself hands over (peer, state): one path with receive()."""
+    moving = SenderState(0.4, -0.2, 0.1, 1.2)
+    by_message, by_state = RelativeLocalizer(), RelativeLocalizer()
+    for loc in (by_message, by_state):
+        loc.odometry(SenderState(0.3, 0.1, 0.0, 1.0), 0.0)
+    assert by_message.receive(msg(5, 1, state=moving), 0.1) == [TrackStarted(0.1, 5)]
+    assert by_state.peer_odometry(5, moving, 0.1) == [TrackStarted(0.1, 5)]
+    for t, d in ((0.2, 2.0), (0.3, 2.1), (0.4, 2.05)):
+        a = by_message.distance(5, d, t)
+        b = by_state.distance(5, d, t)
+        assert a == b
+    assert by_state.peer_state(5) == moving
+    assert by_state.pose(5, 1.0) == by_message.pose(5, 1.0)
+    # A later state replaces the held one in both the same way.
+    assert by_state.peer_odometry(5, STILL_AT, 0.5) == []
+    assert by_state.peer_state(5) == STILL_AT
