@@ -321,9 +321,14 @@ def bench_swarm(
     settle_s: float = 2.0,
     swarm: str = "bench",
     routers: int = 1,
+    per_process: int = 1,
     startup_timeout_s: float | None = None,
 ) -> DaemonBenchRow:
     """Start router(s) + world + ``nodes`` nodes, measure a ``duration_s`` window, stop them.
+
+    ``per_process`` nodes share a process (``swarmd run --address 1-5``), the last
+    process taking what is left; node CPU and wake-ups are then per node, each
+    process's shared among its nodes.
 
     With ``routers`` > 1, routers 2.. connect to router 1 and the nodes are dealt out
     to the routers in turn (node a to router (a - 1) mod ``routers``); the world and the
@@ -331,8 +336,10 @@ def bench_swarm(
     """
     from swarmd.backends.zenoh_medium import direct_callback
 
-    if nodes < 1 or routers < 1:
-        raise ValueError(f"need nodes >= 1 and routers >= 1, got {nodes} and {routers}")
+    if nodes < 1 or routers < 1 or per_process < 1:
+        raise ValueError(
+            f"need nodes, routers and per_process >= 1, got {nodes}, {routers}, {per_process}"
+        )
     endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in range(routers)]
     endpoint = endpoints[0]
     router_names = ["router"] + [f"router{k}" for k in range(2, routers + 1)]
@@ -343,7 +350,15 @@ def bench_swarm(
     error: str | None = None
     session: Any = None
     entities: list[Any] = []
-    node_names = [f"node{a}" for a in range(1, nodes + 1)]
+    groups = [
+        list(range(first, min(first + per_process, nodes + 1)))
+        for first in range(1, nodes + 1, per_process)
+    ]
+
+    def group_name(group: list[int]) -> str:
+        return f"node{group[0]}" if len(group) == 1 else f"nodes{group[0]}-{group[-1]}"
+
+    node_names = [group_name(g) for g in groups]
     zero = DaemonBenchRow(nodes, 0.0, 0, 0, 0, 0, 0, None, 0, 0, 0, 0, 0, 0, 0, os.cpu_count() or 1)
 
     def on_alive(sample: Any) -> None:
@@ -377,9 +392,10 @@ def bench_swarm(
         )
         procs.spawn("world", "world", "--swarm", swarm, "--nodes", str(nodes),
                     "--connect", endpoint)  # fmt: skip
-        for addr in range(1, nodes + 1):
-            procs.spawn(f"node{addr}", "run", "--address", str(addr), "--swarm", swarm,
-                        "--connect", endpoints[(addr - 1) % routers])  # fmt: skip
+        for k, group in enumerate(groups):
+            addresses = str(group[0]) if len(group) == 1 else f"{group[0]}-{group[-1]}"
+            procs.spawn(group_name(group), "run", "--address", addresses, "--swarm", swarm,
+                        "--connect", endpoints[k % routers])  # fmt: skip
         wanted = {str(a) for a in range(1, nodes + 1)}
         deadline = time.monotonic() + (startup_timeout_s or 60.0 + 2.0 * nodes)
         while time.monotonic() < deadline and not procs.dead():
@@ -437,7 +453,7 @@ def bench_swarm(
     def pct(name: str) -> float:
         return 100.0 * (cpu1[name] - cpu0[name]) / window
 
-    node_cpu = [pct(n) for n in node_names]
+    node_cpu = [pct(n) / len(g) for n, g in zip(node_names, groups, strict=True)]
     p99, p99_pooled = _window_p99(before, after)
     busy, stolen, total = (b - a for a, b in zip(host0, host1, strict=True))
 
@@ -466,7 +482,7 @@ def bench_swarm(
         p99_ms=None if p99 is None else p99 * 1000,
         world_cpu=pct("world"),
         router_cpu=sum(pct(name) for name in router_names),
-        node_cpu_mean=sum(node_cpu) / len(node_cpu),
+        node_cpu_mean=sum(pct(n) for n in node_names) / nodes,
         node_cpu_max=max(node_cpu),
         observer_cpu=100.0 * (self1 - self0) / window,
         host_busy=100.0 * cpus * busy / total if total else 0.0,
@@ -535,14 +551,17 @@ def format_detail(row: DaemonBenchRow) -> str:
     )
 
 
-def run_daemon_bench(*, sizes: list[int], duration_s: float, out: TextIO, routers: int = 1) -> int:
+def run_daemon_bench(
+    *, sizes: list[int], duration_s: float, out: TextIO, routers: int = 1, per_process: int = 1
+) -> int:
     """Benchmark each swarm size in ``sizes`` for ``duration_s``; print a table.
 
     Returns 0 when every size was measured (whatever the verdicts), 1 otherwise.
     """
     cpus = os.cpu_count() or 1
     out.write(
-        f"swarmd bench daemon: {routers} router(s) + world + N node processes on loopback, periods "
+        f"swarmd bench daemon: {routers} router(s) + world + N nodes, {per_process} per "
+        "process, on loopback, periods "
         f"U[40,80] ms (nominal {1 / MEAN_PERIOD_S:.2f} TX/s per node), {duration_s:g} s "
         f"per size after all are up, {cpus} CPUs\n"
         f"bars: late (> 5 ms) <= {100 * MAX_LATE_FRACTION:g}% of transmissions, "
@@ -552,7 +571,7 @@ def run_daemon_bench(*, sizes: list[int], duration_s: float, out: TextIO, router
     out.flush()
     rows = []
     for n in sizes:
-        row = bench_swarm(n, duration_s=duration_s, routers=routers)
+        row = bench_swarm(n, duration_s=duration_s, routers=routers, per_process=per_process)
         rows.append(row)
         out.write(format_row(row) + "\n")
         out.flush()

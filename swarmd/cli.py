@@ -168,28 +168,49 @@ def _load_config(model: type[_M], args: argparse.Namespace, overrides: dict[str,
         raise InputError(str(exc)) from exc
 
 
+def node_addresses(text: str) -> list[int]:
+    """``--address``: ``3``, or several nodes for one process: ``1-5``, ``1,3,7``, ``1-4,9``."""
+    addresses: list[int] = []
+    for part in text.split(","):
+        first, dash, last = part.strip().partition("-")
+        try:
+            low = int(first)
+            high = int(last) if dash else low
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an address or a range: {part!r}") from None
+        if not 1 <= low <= high <= 254:
+            raise argparse.ArgumentTypeError(f"addresses are 1..254, low to high: {part!r}")
+        addresses.extend(range(low, high + 1))
+    if len(set(addresses)) != len(addresses):
+        raise argparse.ArgumentTypeError(f"an address given twice: {text!r}")
+    return addresses
+
+
 def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
     import asyncio
 
+    from swarmd.backends.base import load_backend
     from swarmd.config import NodeConfig
-    from swarmd.daemon import run_node
+    from swarmd.daemon import check_shared_process, run_nodes
 
     overrides = _zenoh_overrides(args)
-    if args.address is not None:
-        overrides["node"] = {"address": args.address}
     if args.swarm:
         overrides["swarm"] = args.swarm
-    config = _load_config(NodeConfig, args, overrides)
-    # A backend that can check its options does so now, before zenoh waits for a router.
-    from swarmd.backends.base import load_backend
-
-    check = getattr(load_backend(config.node.backend), "check_config", None)
-    if check is not None:
-        try:
-            check(config.backends.get(config.node.backend, {}))
-        except ValueError as exc:
-            raise InputError(str(exc)) from exc
-    return asyncio.run(run_node(config))
+    configs = []
+    for address in args.address or [None]:
+        if address is not None:
+            overrides["node"] = {"address": address}
+        configs.append(_load_config(NodeConfig, args, overrides))
+    try:
+        check_shared_process(configs)
+        # A backend that can check its options does so now, before zenoh waits for a router.
+        for config in configs:
+            check = getattr(load_backend(config.node.backend), "check_config", None)
+            if check is not None:
+                check(config.backends.get(config.node.backend, {}))
+    except ValueError as exc:
+        raise InputError(str(exc)) from exc
+    return asyncio.run(run_nodes(configs))
 
 
 def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
@@ -407,8 +428,9 @@ def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
         from swarmd.bench_daemon import run_daemon_bench
 
         return run_daemon_bench(
-            sizes=_sizes(args.nodes or "5,10,15,20,25"), duration_s=args.duration or 30.0, out=out
-        )
+            sizes=_sizes(args.nodes or "5,10,15,20,25"), duration_s=args.duration or 30.0,
+            out=out, per_process=args.per_process,
+        )  # fmt: skip
     if args.target == "sim":
         from swarmd.bench import run_sim_bench
 
@@ -583,10 +605,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="run one node (a robot's radio, ranging and published state)",
         description="Run a node until SIGTERM/SIGINT. Configuration: --config NODE.toml "
         "(see configs/node.example.toml), then SWARMD_* environment variables "
-        "(SWARMD_NODE__ADDRESS=3), then these flags.",
+        "(SWARMD_NODE__ADDRESS=3), then these flags. With several addresses "
+        "(--address 1-5), each node is that configuration with its own address.",
     )
     p.add_argument("--config", help="node configuration (TOML)")
-    p.add_argument("--address", type=int, default=None, help="node address 1..254")
+    p.add_argument(
+        "--address",
+        type=node_addresses,
+        default=None,
+        metavar="ADDR",
+        help="node address 1..254; or several (1-5, 1,3,7) to run that many nodes of a "
+        "virtual swarm in this process, sharing one zenoh session (zenoh backend only: on "
+        "one machine, a process per node spends most of its CPU being woken)",
+    )
     p.add_argument("--swarm", default=None, help="swarm name")
     zenoh_flags(p, listen=True)
     p.add_argument("--mode", choices=["client", "peer"], default=None, help="zenoh mode")
@@ -812,6 +843,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=float, default=None,
         help="sim: simulated seconds (200); daemon: wall seconds per size (30); "
         "crazyflie: wall seconds per frame size (5)",
+    )  # fmt: skip
+    p.add_argument(
+        "--per-process", type=int, default=1, metavar="K",
+        help="daemon: nodes per swarmd run process (1: a process per node, as on robots)",
     )  # fmt: skip
     p.set_defaults(func=cmd_bench)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from swarmd.backends.base import load_backend
@@ -37,22 +38,40 @@ async def close_session(session: Any) -> None:
 
 async def run_node(config: NodeConfig, stop: asyncio.Event | None = None) -> int:
     """``swarmd run``: one node until SIGTERM/SIGINT (or ``stop``)."""
+    return await run_nodes([config], stop)
+
+
+async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = None) -> int:
+    """``swarmd run`` with one or several nodes in this process, until SIGTERM/SIGINT.
+
+    Several nodes share one zenoh session (their configurations must agree on
+    it; :func:`check_shared_process` says so): a virtual swarm on one machine
+    then pays one process's wake-ups per air bundle instead of one per node,
+    which is what a node's CPU mostly goes to (docs/benchmarks.md § Daemon).
+    Each node keeps its own backend, liveliness token, queryable and state; a
+    failure in one stops them all (the process is the unit systemd restarts).
+    """
     from swarmd.node import Node
     from swarmd.sdnotify import Notifier
 
+    if not configs:
+        raise ValueError("run_nodes needs at least one node configuration")
+    check_shared_process(configs)
     stop = stop or asyncio.Event()
     install_stop_handlers(stop)
     notifier = Notifier()
-    factory = load_backend(config.node.backend)
-    session = await open_session(zenoh_config(config.zenoh))
+    session = await open_session(zenoh_config(configs[0].zenoh))
     try:
-        backend = factory(
-            config.backends.get(config.node.backend, {}),
-            swarm=config.swarm,
-            address=config.node.address,
-            session=session,
-        )
-        node = Node(config, session=session, backend=backend)
+        nodes = []
+        for config in configs:
+            factory = load_backend(config.node.backend)
+            backend = factory(
+                config.backends.get(config.node.backend, {}),
+                swarm=config.swarm,
+                address=config.node.address,
+                session=session,
+            )
+            nodes.append(Node(config, session=session, backend=backend))
         interval = notifier.watchdog_interval()
         if interval is not None:
             last = [0.0]
@@ -64,16 +83,62 @@ async def run_node(config: NodeConfig, stop: asyncio.Event | None = None) -> int
                     notifier.watchdog()
                     last[0] = now
 
-            node.on_tick = tick
+            for node in nodes:
+                node.on_tick = tick
 
-        def ready() -> None:
-            notifier.ready(f"node {config.node.address} ranging")
+        waiting = {node.address for node in nodes}
 
-        await node.run(stop, on_ready=ready)
+        def ready_for(address: int) -> Callable[[], None]:
+            def ready() -> None:
+                waiting.discard(address)
+                if not waiting:
+                    names = ", ".join(str(n.address) for n in nodes)
+                    notifier.ready(f"node{'s' if len(nodes) > 1 else ''} {names} ranging")
+
+            return ready
+
+        async def run_one(node: Node) -> None:
+            try:
+                await node.run(stop, on_ready=ready_for(node.address))
+            finally:
+                stop.set()  # one node ending (by failing) ends the process's others
+
+        outcomes = await asyncio.gather(*(run_one(n) for n in nodes), return_exceptions=True)
         notifier.stopping()
+        for outcome in outcomes:  # every node has wound down: now the first failure, if any
+            if isinstance(outcome, BaseException):
+                raise outcome
     finally:
         await close_session(session)
     return 0
+
+
+def check_shared_process(configs: Sequence[NodeConfig]) -> None:
+    """Raise ValueError unless ``configs`` can run as nodes of one process.
+
+    They need distinct addresses, one swarm and one zenoh configuration (one
+    session), the zenoh backend (a serial port or a Crazyflie is one radio per
+    process), and no frame authentication (its frame counter file is per node).
+    """
+    if len(configs) < 2:
+        return
+    addresses = [c.node.address for c in configs]
+    if len(set(addresses)) != len(addresses):
+        raise ValueError(f"node.address: the same address twice in one process: {addresses}")
+    first = configs[0]
+    for config in configs[1:]:
+        if config.swarm != first.swarm:
+            raise ValueError("swarm: nodes of one process must be in the same swarm")
+        if config.zenoh != first.zenoh:
+            raise ValueError("zenoh: nodes of one process share one session and its settings")
+    for config in configs:
+        if config.node.backend != "zenoh":
+            raise ValueError(
+                f"node.backend: several nodes per process need the zenoh backend, "
+                f"not {config.node.backend!r}"
+            )
+        if config.auth.enabled:
+            raise ValueError("auth.enabled: authenticated nodes run one per process")
 
 
 async def run_router(config: RouterConfig, stop: asyncio.Event | None = None) -> int:
