@@ -10,7 +10,6 @@ tokens and exits 0.
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import time
