@@ -205,6 +205,42 @@ class TruthPayload(_Payload):
     )
 
 
+class FormationFollower(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    node: int = _f("the follower, 1..254", ge=1, le=254)
+    place: tuple[float, float] = _f(
+        "its set place in the leader's horizontal frame (x ahead, y to the left), m"
+    )
+    state: Literal["initialization", "following", "hovering"] = _f(
+        "initialization: still flying the Eq. (10) manoeuvre; following: flying Eq. (13) on "
+        "its node's estimate of the leader; hovering: no fresh estimate (none yet, no distance "
+        "fused yet, or older than max_age_s)"
+    )
+    estimate_age_s: float | None = _f(
+        "age of the latest usable estimate of the leader from the follower's relpose, s "
+        "(null: none yet)"
+    )
+    error_m: float = _f("distance from its place in the leader's frame now, from the truth, m")
+
+
+class FormationStats(BaseModel):
+    """A world flying a formation (``[drones] then = "formation"``): how each follower does."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    leader: int = _f("the leader's address", ge=1, le=254)
+    since_s: float = _f("world time at which the formation starts (the end of init_s), s")
+    max_age_s: float = _f("a follower with an older estimate of the leader hovers, s")
+    followers: list[FormationFollower] = _f("one entry per follower, by address")
+    relpose: dict[str, int] = _f(
+        "relpose samples received from the followers and what became of them: received, used "
+        "(an estimate of the leader kept), unfused (the leader tracked, no distance fused yet), "
+        "no-leader, out-of-order, and malformed ones by reason: bad-json, invalid, "
+        "node-mismatch, non-finite"
+    )
+
+
 class WorldStatsPayload(_Payload):
     """Reply of the ``swarmd/<swarm>/world/stats`` queryable: what the medium did so far."""
 
@@ -220,6 +256,9 @@ class WorldStatsPayload(_Payload):
         "receptions lost, by reason: half-duplex, collision, per, random-loss"
     )
     malformed: dict[str, int] = _f("TX requests that could not be parsed, by reason")
+    formation: FormationStats | None = _f(
+        "the formation's followers (a world flying a formation; absent otherwise)", default=None
+    )
 
 
 #: Payload model per key leaf, for schema generation and validation.

@@ -199,11 +199,23 @@ class DronesSection(_Strict):
     #: Its largest velocity component, m/s, and half period T, s.
     init_v_max_m_s: float = Field(1.0, gt=0)
     init_half_period_s: float = Field(1.0, gt=0)
-    #: After it: "random" (waypoints around the start, on dead reckoning) or "hover".
-    then: Literal["random", "hover"] = "random"
+    #: After it: "random" (waypoints around the start, on dead reckoning), "hover", or
+    #: "formation" (the leader flies the random flight, every other drone holds a place
+    #: in the leader's frame with seed 001 Eq. 13 on its own node's relpose estimate).
+    then: Literal["random", "hover", "formation"] = "random"
     #: Random flight: half side of the square of waypoints, m, and speed, m/s.
     random_half_side_m: float = Field(1.5, gt=0)
     random_speed_m_s: float = Field(0.5, gt=0)
+    #: Formation: the leader's address (one of the drones, 1..nodes).
+    formation_leader: int = Field(1, ge=1, le=254)
+    #: Formation: set places in the leader's frame (x ahead, y to its left), m, by follower
+    #: address; a follower not listed holds its take-off place relative to the leader.
+    formation_places: dict[int, tuple[float, float]] = Field(default_factory=dict)
+    #: Formation: Eq. (13)'s gain k_c, 1/s, and the followers' speed limit, m/s.
+    formation_gain: float = Field(1.0, gt=0)
+    formation_max_speed_m_s: float = Field(1.0, gt=0)
+    #: Formation: a follower whose latest estimate of the leader is older than this hovers, s.
+    formation_max_age_s: float = Field(1.0, gt=0)
     #: Start headings are uniform in +-yaw_spread_rad.
     yaw_spread_rad: float = Field(0.5, ge=0, le=math.pi)
     #: Odometry published to the nodes this often, Hz (each sample the mean of the
@@ -212,6 +224,18 @@ class DronesSection(_Strict):
     #: Odometry noise (seed 001 §VI-A): velocity per axis, m/s; yaw rate, rad/s.
     velocity_noise_m_s: float = Field(0.25, ge=0)
     yaw_rate_noise_rad_s: float = Field(0.01, ge=0)
+
+    @model_validator(mode="after")
+    def _formation_places(self) -> DronesSection:
+        for addr, place in self.formation_places.items():
+            if not 1 <= addr <= 254 or addr == self.formation_leader:
+                raise ValueError(
+                    f"formation_places: {addr} is not a follower address "
+                    f"(1..254, not formation_leader {self.formation_leader})"
+                )
+            if not all(math.isfinite(v) for v in place):
+                raise ValueError(f"formation_places: the place of {addr} must be finite")
+        return self
 
 
 class WorldConfig(_Strict):

@@ -116,6 +116,7 @@ from swarmd.sim.drones import (
 )
 from swarmd.sim.medium import LOSS_REASONS, Medium, Transmission
 from swarmd.sim.mobility import Mobility, Static, Vec3
+from swarmd.world_formation import FormationLink, subscribe_relpose
 
 __all__ = ["World", "run_world"]
 
@@ -207,8 +208,12 @@ class World:
         self.mobility: Mobility = config.mobility.build(config.nodes, mobility_rng, base_dir)
         #: The virtual drones (``[drones]``), which are then the mobility.
         self.drones: DroneSwarm | None = None
+        #: Followers flying on their nodes' relpose (``[drones] then = "formation"``).
+        self.formation: FormationLink | None = None
         if config.drones.enabled:
-            self.drones = _drone_swarm(config.drones, self.mobility, Random(master.getrandbits(64)))
+            self.drones, self.formation = _drone_swarm(
+                config.drones, self.mobility, Random(master.getrandbits(64))
+            )
             self.mobility = self.drones
         self._mobility_addrs = frozenset(self.mobility.addresses)
         self._static = isinstance(self.mobility, Static)
@@ -289,6 +294,8 @@ class World:
                 world_key(swarm, "medium/odometry"), **medium_publisher_options()
             )
             self._entities.append(self._odometry_pub)
+        if self.formation is not None:
+            self._entities.append(subscribe_relpose(session, swarm, self.formation, loop, self._t0))
         self._entities.append(
             session.declare_subscriber(self._tx_prefix + "*", direct_callback(tx_cb))
         )
@@ -358,6 +365,9 @@ class World:
             counters=dict(self._counters),
             losses=dict(self._losses),
             malformed=dict(self._malformed),
+            formation=None
+            if self.formation is None or self.drones is None or self._loop is None
+            else self.formation.stats(max(0.0, self.now()), self.drones),
         )
 
     def _reply_stats(self, query: Any) -> None:
@@ -703,6 +713,8 @@ class World:
                 addr, sum(o.vx for o in samples) / n, sum(o.vy for o in samples) / n,
                 sum(o.yaw_rate for o in samples) / n, samples[-1].height,
             ))  # fmt: skip
+        if self.formation is not None:
+            self.formation.odometry(records)
         try:
             pub.put(encode_odometry(records))
         except zenoh.ZError:
@@ -711,10 +723,15 @@ class World:
         self._counters["odometry_published"] += 1
 
 
-def _drone_swarm(config: DronesSection, layout: Mobility, rng: Random) -> DroneSwarm:
-    """Drones where ``layout`` puts nodes at t = 0, with random headings and their pilots."""
+def _drone_swarm(
+    config: DronesSection, layout: Mobility, rng: Random
+) -> tuple[DroneSwarm, FormationLink | None]:
+    """Drones where ``layout`` puts nodes at t = 0, with random headings and their pilots.
+
+    In formation, also the link that gives the followers' pilots their nodes' relpose.
+    """
     start: dict[int, tuple[float, float, float, float]] = {}
-    pilots: dict[int, Pilot] = {}
+    phases: dict[int, list[tuple[float, Pilot]]] = {}
     spread = config.yaw_spread_rad
     for addr in layout.addresses:
         x, y, z = layout.position(addr, 0.0)
@@ -725,17 +742,24 @@ def _drone_swarm(config: DronesSection, layout: Mobility, rng: Random) -> DroneS
             phase_s=rng.uniform(0.0, 2.0 * config.init_half_period_s),
         )  # fmt: skip
         after: Pilot = Hover()
-        if config.then == "random":
+        leads = config.then == "formation" and addr == config.formation_leader
+        if config.then == "random" or leads:
             after = WaypointFlight(
                 Random(rng.getrandbits(64)), half_side_m=config.random_half_side_m,
                 speed_m_s=config.random_speed_m_s,
             )  # fmt: skip
-        pilots[addr] = Phases([(0.0, manoeuvre), (config.init_s, after)])
+        phases[addr] = [(0.0, manoeuvre), (config.init_s, after)]
+    formation = None
+    if config.then == "formation":
+        formation = FormationLink.from_config(config, start)
+        for follower in formation.followers:
+            phases[follower][1] = (config.init_s, formation.pilot(follower))
     drone_config = DroneConfig(
         velocity_noise_m_s=config.velocity_noise_m_s,
         yaw_rate_noise_rad_s=config.yaw_rate_noise_rad_s,
     )
-    return DroneSwarm(start, Random(rng.getrandbits(64)), drone_config, pilots)
+    pilots: dict[int, Pilot] = {a: Phases(p) for a, p in phases.items()}
+    return DroneSwarm(start, Random(rng.getrandbits(64)), drone_config, pilots), formation
 
 
 def _parse_address(chunk: str) -> int | None:
