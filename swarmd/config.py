@@ -238,6 +238,16 @@ class DronesSection(_Strict):
         return self
 
 
+class FaultsSection(_Strict):
+    """Fault injection in a running world, for tests and drills (docs/reliability.md).
+
+    Off by default: a world without it declares nothing to inject faults with.
+    """
+
+    #: Answer ``swarmd/<swarm>/world/control/clock``: jump or set a node's radio clock.
+    control: bool = False
+
+
 class WorldConfig(_Strict):
     """The ``swarmd world`` process: the virtual radio channel and world of a swarm."""
 
@@ -254,6 +264,7 @@ class WorldConfig(_Strict):
     truth_hz: float = Field(10.0, gt=0)
     #: How far ahead of real time the world schedules an immediate transmission, s.
     tx_latency_s: float = Field(0.002, ge=0)
+    faults: FaultsSection = FaultsSection()
 
 
 class AccessSection(_Strict):

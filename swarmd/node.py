@@ -706,6 +706,8 @@ class Node:
                 "frames_processed": self.core.counters.processed,
                 "dropped": dict(self.core.counters.dropped),
                 "distances": self.core.counters.distances,
+                # Computed distances withheld, by reason (docs/reliability.md, the clock check).
+                "distances_refused": {"clock-check": self.core.clock_refused},
                 "neighbors": self.core.neighbor_count,
                 "rx_to_publish_window_s": hist.window_s,
                 "rx_to_publish_p50_ms": ms(0.50),

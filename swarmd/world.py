@@ -78,6 +78,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import heapq
+import json
 import logging
 import math
 import signal
@@ -116,6 +117,12 @@ from swarmd.sim.drones import (
 )
 from swarmd.sim.medium import LOSS_REASONS, Medium, Transmission
 from swarmd.sim.mobility import Mobility, Static, Vec3
+from swarmd.world_faults import (
+    CLOCK_CONTROL_KEY,
+    ClockControlError,
+    apply_clock_request,
+    parse_clock_request,
+)
 from swarmd.world_formation import FormationLink, subscribe_relpose
 
 __all__ = ["World", "run_world"]
@@ -300,6 +307,14 @@ class World:
             session.declare_subscriber(self._tx_prefix + "*", direct_callback(tx_cb))
         )
         self._entities.append(session.declare_queryable(world_key(swarm, "stats"), stats_cb))
+        if self.config.faults.control:  # off by default: nothing declared
+
+            def clock_control_cb(query: zenoh.Query) -> None:
+                call(self._reply_clock_control, query)
+
+            self._entities.append(session.declare_queryable(
+                world_key(swarm, CLOCK_CONTROL_KEY), clock_control_cb
+            ))  # fmt: skip
         liveliness = session.liveliness()
         self._entities.append(
             liveliness.declare_subscriber(key(swarm, "*", "alive"), alive_cb, history=True)
@@ -377,6 +392,49 @@ class World:
                 query.reply(world_key(self.config.swarm, "stats"), payload)
         finally:
             query.drop()
+
+    def _reply_clock_control(self, query: Any) -> None:
+        """Fault injection (``[faults] control``): jump or set a node's radio clock; the reply."""
+        try:
+            if self._session is None:
+                return
+            payload = query.payload
+            try:
+                request = parse_clock_request(b"" if payload is None else payload.to_bytes())
+                clock, jump = apply_clock_request(self.clock(request.node), request, self.now())
+            except ClockControlError as exc:
+                query.reply_err(json.dumps({"error": exc.reason}))
+                return
+            retimed = self.jump_clock(request.node, clock)
+            log.warning(
+                "fault control: node %d's clock jumped by %d ticks (%d -> %d)",
+                jump.node, jump.jump_ticks, jump.before_ticks, jump.after_ticks,
+            )  # fmt: skip
+            reply = jump.to_json(retimed=retimed)
+            query.reply(world_key(self.config.swarm, CLOCK_CONTROL_KEY), reply)
+        finally:
+            query.drop()
+
+    def jump_clock(self, addr: int, clock: NodeClock) -> int:
+        """Give node ``addr`` the radio clock ``clock`` from now on; frames retimed.
+
+        A jump takes effect for every stamp the world computes from now on. Frames
+        already accepted keep their on-air instants (the medium's order is fixed once
+        a frame is accepted), and a delayed TX among them no longer reports the
+        ``at_ts`` it asked for but what the new clock reads when it goes on air, as
+        every reception does: the stamps stay those of one counter that jumped. Frames
+        on air in the last few ms (not yet completed: ``late_tolerance_s`` plus
+        ``linger_s``) are stamped with the new clock too, so the jump happens at the
+        control's instant to within those few ms. Returns how many delayed TX were
+        retimed so.
+        """
+        self._clocks[addr] = clock
+        retimed = 0
+        for pending in self._scheduled.get(addr, ()):
+            if pending.at_ts is not None:
+                pending.at_ts = None
+                retimed += 1
+        return retimed
 
     @property
     def members(self) -> tuple[int, ...]:

@@ -20,6 +20,8 @@ from swarmd.backends.base import BackendState, RxFrame, StateChanged, TxDone
 from swarmd.backends.medium_wire import AirMessage, decode_bundle, encode_tx
 from swarmd.backends.zenoh_medium import ZenohMediumBackend
 from swarmd.config import WorldConfig, load
+from swarmd.mac.dstwr import TS_MASK, TS_WRAP
+from swarmd.sim.clock import TICKS_PER_S
 from swarmd.world import World, run_world
 from tests.backends import (
     clients,
@@ -228,3 +230,65 @@ async def test_stats_queryable_answers_with_the_counters() -> None:
         assert counters["deliveries"] + sum(payload["losses"].values()) == 2 * 3
         assert counters["air_published"] == 3 >= counters["bundles_published"] >= 1
         assert set(payload["losses"]) == {"half-duplex", "collision", "per", "random-loss"}
+
+
+def _control(session: Any, payload: object, timeout: float = 3.0) -> list[Any]:
+    """A ``world/control/clock`` query; its replies (blocking: run it in a thread)."""
+    body = payload if isinstance(payload, bytes) else json.dumps(payload)
+    return list(session.get(world_key("t", "control/clock"), payload=body, timeout=timeout))
+
+
+async def test_clock_control_is_off_by_default() -> None:
+    async with virtual_swarm((1,)) as sw:
+        request = {"node": 1, "jump_ticks": 5}
+        replies = await asyncio.to_thread(_control, sw.sessions[1], request, 1.0)
+        assert replies == []
+
+
+async def test_clock_control_jumps_and_sets_a_clock_and_refuses_bad_requests() -> None:
+    async with virtual_swarm((1, 2), world_fields={"faults": {"control": True}}) as sw:
+        world, session = sw.world, sw.sessions[2]
+        (reply,) = await asyncio.to_thread(_control, session, {"node": 1, "jump_ticks": -2_000})
+        assert reply.ok is not None
+        jump = json.loads(reply.ok.payload.to_bytes())
+        assert jump["node"] == 1 and jump["jump_ticks"] == -2_000 and jump["retimed"] == 0
+        assert jump["after_ticks"] == (jump["before_ticks"] - 2_000) & TS_MASK
+        # Set half a second before the wrap: the clock reads that, and the next TX says so.
+        target = TS_WRAP - TICKS_PER_S // 2
+        (reply,) = await asyncio.to_thread(_control, session, {"node": 1, "set_ticks": target})
+        assert reply.ok is not None
+        assert json.loads(reply.ok.payload.to_bytes())["after_ticks"] == target
+        sw.backends[1].transmit(b"after the set")
+        done = await next_event(sw.backends[1], TxDone)
+        assert done.tx_ts is not None and 0 < done.tx_ts - target < TICKS_PER_S // 5
+        await asyncio.sleep(0.6)  # past the wrap: the reading starts again near 0
+        assert world.radio_time(1) < TICKS_PER_S // 5
+        for bad, reason in [
+            (b"{not json", "not JSON"),
+            ([1, 2], "JSON object"),
+            ({"node": 1, "jump": 5}, "unknown field"),
+            ({"node": 0, "jump_ticks": 5}, "node must be"),
+            ({"node": 1}, "exactly one"),
+            ({"node": 1, "jump_ticks": 5, "set_ticks": 5}, "exactly one"),
+            ({"node": 1, "jump_ticks": True}, "integer"),
+            ({"node": 1, "set_ticks": TS_WRAP}, "set_ticks must be"),
+        ]:
+            (reply,) = await asyncio.to_thread(_control, session, bad)
+            assert reply.err is not None, bad
+            assert reason in json.loads(reply.err.payload.to_bytes())["error"]
+        # The world serves on.
+        sw.backends[2].transmit(b"still here")
+        assert (await next_event(sw.backends[2], TxDone)).tx_ts is not None
+
+
+async def test_a_delayed_tx_accepted_before_a_jump_is_stamped_by_the_new_clock() -> None:
+    async with virtual_swarm((1, 2)) as sw:
+        world = sw.world
+        at_ts = (world.radio_time(1) + TICKS_PER_S // 20) & TS_MASK  # 50 ms ahead
+        sw.backends[1].transmit(b"delayed", at_ts)
+        await wait_for(lambda: bool(world._scheduled.get(1)), what="request accepted")
+        assert world.jump_clock(1, world.clock(1).shifted(3_000)) == 1
+        done = await next_event(sw.backends[1], TxDone)
+        assert done.tx_ts == (at_ts + 3_000) & TS_MASK
+        rx = await next_event(sw.backends[2], RxFrame)
+        assert rx.data == b"delayed"

@@ -178,6 +178,8 @@ class _Counters:
     distances: int = 0
     #: TX reports older than the newest one kept, ignored (see :meth:`SwarmRanging.tx_done`).
     tx_out_of_order: int = 0
+    #: Distances the clock check refused with neighbours whose table is gone.
+    clock_refused_retired: int = 0
 
 
 class SwarmRanging:
@@ -229,6 +231,12 @@ class SwarmRanging:
     @property
     def neighbor_count(self) -> int:
         return len(self._tables)
+
+    @property
+    def clock_refused(self) -> int:
+        """Distances the clock check refused (a clock jump), with every neighbour ever."""
+        live = sum(t.clock_rejected for t in self._tables.values())
+        return self.counters.clock_refused_retired + live
 
     def neighbors(self) -> list[NeighborInfo]:
         return [
@@ -416,7 +424,7 @@ class SwarmRanging:
         return table
 
     def _remove_table(self, peer: int) -> None:
-        del self._tables[peer]
+        self.counters.clock_refused_retired += self._tables.pop(peer).clock_rejected
         self._addresses.remove(peer)
         self._speed.pop(peer, None)
         self._last_range.pop(peer, None)

@@ -79,6 +79,22 @@ class NodeClock:
         delta_ticks = float(now - whole + ahead) - extra
         return near_true_time + delta_ticks / (TICKS_PER_S * self.rate)
 
+    def shifted(self, delta_ticks: int) -> NodeClock:
+        """The same crystal with its counter moved by ``delta_ticks`` (a jump, a counter reset).
+
+        Drift is a property of the crystal and stays; only the reading moves, from
+        every true time on (the caller decides from when the new clock applies).
+        """
+        return NodeClock(offset_ticks=(self.offset_ticks + delta_ticks) & TS_MASK,
+                         drift_ppm=self.drift_ppm)  # fmt: skip
+
+    def set_to(self, local_ticks: int, true_time_s: float) -> NodeClock:
+        """The same crystal, its counter set so that it reads ``local_ticks`` at ``true_time_s``.
+
+        ``ticks_at(true_time_s)`` of the result is exactly ``local_ticks`` (mod 2^40).
+        """
+        return self.shifted(local_ticks - self.ticks_at(true_time_s))
+
     @classmethod
     def random(cls, rng: Random, max_drift_ppm: float = 10.0) -> NodeClock:
         """A clock with offset uniform in [0, 2^40) and drift uniform in ±max_drift_ppm."""

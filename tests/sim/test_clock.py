@@ -124,3 +124,31 @@ def test_random_ranges_and_determinism() -> None:
 def test_rejects_bad_drift(drift: float) -> None:
     with pytest.raises(ValueError, match="drift_ppm"):
         NodeClock(drift_ppm=drift)
+
+
+@given(
+    offset=st.integers(0, TS_MASK),
+    drift=st.floats(-20.0, 20.0),
+    t=st.floats(0.0, 1e5),
+    target=st.integers(0, TS_MASK),
+)
+def test_set_to_reads_the_value_asked_for_and_keeps_the_crystal(
+    offset: int, drift: float, t: float, target: int
+) -> None:
+    clock = NodeClock(offset, drift)
+    set_clock = clock.set_to(target, t)
+    assert set_clock.ticks_at(t) == target
+    assert set_clock.drift_ppm == drift
+    # From then on it runs as the old one, moved by a constant.
+    later = t + 3.7
+    moved = (set_clock.ticks_at(later) - clock.ticks_at(later)) & TS_MASK
+    assert moved == (target - clock.ticks_at(t)) & TS_MASK
+
+
+def test_shifted_moves_every_reading_by_the_jump() -> None:
+    clock = NodeClock(offset_ticks=TS_MASK - 10, drift_ppm=4.0)
+    for jump in (150, -2_000, 16 * TICKS_PER_S // 1000, -(2**39)):
+        jumped = clock.shifted(jump)
+        assert 0 <= jumped.offset_ticks < TS_WRAP
+        for t in (0.0, 1.5, 17.3):
+            assert jumped.ticks_at(t) == (clock.ticks_at(t) + jump) & TS_MASK

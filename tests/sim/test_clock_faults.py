@@ -63,6 +63,21 @@ def test_a_clock_jump_never_yields_a_distance_a_metre_off(jump: int) -> None:
     assert len(after) > 0.3 * len(errors)  # ranging goes on after the jump
 
 
+def test_the_core_counts_the_refusals_of_a_jump() -> None:
+    """``SwarmRanging.clock_refused`` (in ``status``) sums them over every neighbour."""
+    sim, _ = run(10.0)
+    clock = sim.nodes[3].clock
+    sim.nodes[3].clock = JumpingClock(clock.offset_ticks, clock.drift_ppm, 5.0, 2_000)
+    sim.run()
+    for addr, node in sim.nodes.items():
+        tables = node.core._tables
+        assert node.core.clock_refused == sum(t.clock_rejected for t in tables.values())
+        if addr != 3:  # only exchanges with the node that jumped are refused
+            assert node.core.clock_refused == tables[3].clock_rejected
+    assert sim.nodes[3].core.clock_refused > 0
+    assert sum(sim.nodes[a].core.clock_refused for a in (1, 2, 4, 5)) > 0
+
+
 def test_without_the_clock_check_a_jump_does_corrupt_distances() -> None:
     """The check is what keeps the bound above: off, the same jump costs metres."""
     sim, errors = run(10.0, ranging={"max_clock_ppm": None})
