@@ -4,8 +4,9 @@
 
 Optional: ``SWARMD_HW_CRAZYFLIE_MODE=onboard`` (default ``frames``: the swarmd app must be
 flashed), ``SWARMD_HW_CRAZYFLIE_PEERS=1,2`` (onboard mode: addresses of other ranging
-Crazyflies that are switched on nearby), ``SWARMD_HW_INTERACTIVE=1`` (asks you to switch the
-Crazyflie off and on, to check reconnection). See hwtests/README.md.
+Crazyflies that are switched on nearby), ``SWARMD_HW_CRAZYFLIE_STATES=0`` (onboard mode with
+firmware that lacks the ``neighbor`` log group: distances only), ``SWARMD_HW_INTERACTIVE=1``
+(asks you to switch the Crazyflie off and on, to check reconnection). See hwtests/README.md.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ if TYPE_CHECKING:
 URI = os.environ.get("SWARMD_HW_CRAZYFLIE_URI")
 MODE = os.environ.get("SWARMD_HW_CRAZYFLIE_MODE", "frames")
 PEERS = [int(p) for p in os.environ.get("SWARMD_HW_CRAZYFLIE_PEERS", "").split(",") if p]
+STATES = os.environ.get("SWARMD_HW_CRAZYFLIE_STATES", "1") != "0"
 
 pytestmark = pytest.mark.skipif(not URI, reason="no Crazyflie: set SWARMD_HW_CRAZYFLIE_URI")
 
@@ -39,7 +41,8 @@ async def backend(**options: object) -> AsyncIterator[CrazyflieBackend]:
     from swarmd.backends.base import BackendState, StateChanged
     from swarmd.backends.crazyflie import CrazyflieBackend
 
-    config = {"uri": URI, "mode": MODE, "connect_timeout_s": 30.0, **options}
+    config = {"uri": URI, "mode": MODE, "connect_timeout_s": 30.0, "onboard_states": STATES,
+              **options}  # fmt: skip
     if PEERS:
         config["onboard_peers"] = PEERS
     address = int(os.environ.get("SWARMD_HW_ADDRESS", "1"))
@@ -115,6 +118,30 @@ async def test_onboard_distances_arrive() -> None:
                 seen[event.peer] = event.distance_m
         assert set(seen) == set(PEERS), f"distances from {sorted(seen)}, expected {PEERS}"
         print(f"onboard distances: {seen}")
+
+
+@pytest.mark.skipif(MODE != "onboard" or not PEERS or not STATES,
+                    reason="onboard mode, peers nearby, firmware with neighbour states")
+async def test_onboard_neighbour_states_arrive() -> None:
+    from swarmd.backends.crtp_frames import NeighborState
+
+    async with backend(odometry=False, onboard_state_period_ms=50) as b:
+        fresh: dict[int, int] = {}
+        deadline = time.monotonic() + 15
+        while not all(fresh.get(p, 0) >= 3 for p in PEERS) and time.monotonic() < deadline:
+            try:
+                event = await asyncio.wait_for(b.sensor_events.get(), deadline - time.monotonic())
+            except TimeoutError:
+                break
+            if isinstance(event, NeighborState) and event.fresh:
+                s = event.state
+                # Crazyflies on a table or hovering: plausible values, whatever the noise.
+                assert math.hypot(s.vx, s.vy) < 5 and abs(s.yaw_rate) < 10, s
+                assert -1 < s.height < 10, s
+                fresh[event.peer] = fresh.get(event.peer, 0) + 1
+        assert all(fresh.get(p, 0) >= 3 for p in PEERS), f"fresh states {fresh}, peers {PEERS}"
+        assert not any(k.startswith("malformed") for k in b.health.dropped), b.health.dropped
+        print(f"onboard neighbour states (fresh samples per peer): {fresh}")
 
 
 @pytest.mark.skipif(not os.environ.get("SWARMD_HW_INTERACTIVE"), reason="interactive only")

@@ -9,8 +9,10 @@ driver. The test sees them only through the public zenoh API.
 from __future__ import annotations
 
 import signal
+import subprocess
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
@@ -124,3 +126,110 @@ def test_crazyflie_link_loss_and_return(mixed: Swarm) -> None:
     expected = {(CRAZYFLIE, a) for a in VIRTUAL} | {(a, CRAZYFLIE) for a in VIRTUAL}
     assert mixed.wait(lambda: expected <= mixed.ranged_pairs(back), 5.0)
     assert mixed.health[CRAZYFLIE]["backend"]["reconnects"] >= 1
+
+
+ONBOARD_WORLD_TOML = """
+swarm = "{swarm}"
+seed = 11
+nodes = 4
+[zenoh]
+connect = ["{endpoint}"]
+[mobility]
+model = "static-grid"
+spacing_m = 2.0
+height_m = 1.0
+[drones]
+enabled = true
+init_s = 600.0
+init_v_max_m_s = 1.5
+"""
+
+ONBOARD_NODE_TOML = """
+swarm = "{swarm}"
+[node]
+address = {address}
+backend = "crazyflie"
+[zenoh]
+connect = ["{endpoint}"]
+[estimation]
+enabled = true
+[backends.crazyflie]
+uri = "udp://127.0.0.1:{port}"
+mode = "onboard"
+onboard_peers = [1, 2, 3]
+"""
+
+#: Each of node 4's estimates, median over the last WINDOW_S, must come within this, m
+#: (issue 6's acceptance for the virtual nodes' own estimates).
+ONBOARD_TOLERANCE_M = 0.3
+
+
+def test_onboard_crazyflie_node_publishes_relpose_converging_to_truth(tmp_path: Any) -> None:
+    """Onboard mode end to end: the firmware (the fake) ranges and logs its neighbours' states.
+
+    Node 4 sees no frame: its distances and its neighbours' velocity, yaw rate and
+    height arrive as log variables through cflib, its own odometry as the odometry
+    block, and its relative EKFs must still find where nodes 1-3 are while the world
+    flies the initialization manoeuvre.
+    """
+    import json
+    import statistics
+
+    import zenoh
+
+    from tests.test_e2e_estimation import WINDOW_S, _Observer
+
+    swarm = "e2e-cf-onboard"
+    sw = Swarm(f"tcp/127.0.0.1:{free_port()}")
+    observer = _Observer()
+    world = tmp_path / "world.toml"
+    world.write_text(ONBOARD_WORLD_TOML.format(swarm=swarm, endpoint=sw.endpoint))
+    cf_port = udp_port()
+    node = tmp_path / "node4.toml"
+    node.write_text(ONBOARD_NODE_TOML.format(swarm=swarm, endpoint=sw.endpoint,
+                                             address=CRAZYFLIE, port=cf_port))  # fmt: skip
+    sw.spawn("router", "router", "--listen", sw.endpoint)
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps([sw.endpoint]))
+    cfg.insert_json5("connect/timeout_ms", "-1")
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    session: Any = zenoh.open(cfg)
+    subs = [session.declare_subscriber(f"swarmd/{swarm}/{leaf}", observer.on_sample)
+            for leaf in ("*/relpose", "world/truth")]  # fmt: skip
+    try:
+        sw.spawn("world", "world", "--config", str(world))
+        sw.spawn("fake", "emulate", "crazyflie", "--onboard", "--port", str(cf_port), "--address",
+                 str(CRAZYFLIE), "--swarm", swarm, "--connect", sw.endpoint)  # fmt: skip
+        for addr in VIRTUAL:
+            sw.spawn(f"node{addr}", "run", "--address", str(addr), "--swarm", swarm,
+                     "--connect", sw.endpoint)  # fmt: skip
+        sw.spawn(f"node{CRAZYFLIE}", "run", "--config", str(node))
+        pairs = {(CRAZYFLIE, a) for a in VIRTUAL}
+        # The virtual nodes converge in 20-40 s here (tests/test_e2e_estimation.py).
+        deadline = time.monotonic() + 55.0
+        medians: dict[tuple[int, int], float] = {}
+        while time.monotonic() < deadline:
+            time.sleep(1.0)
+            errors = observer.errors(since=time.time() - WINDOW_S)
+            medians = {p: statistics.median(e) for p, e in errors.items() if len(e) >= 10}
+            print({p: round(m, 2) for p, m in sorted(medians.items())})  # shown with -s
+            if set(medians) == pairs and max(medians.values()) <= ONBOARD_TOLERANCE_M:
+                break
+        assert set(medians) == pairs, f"estimates of {sorted(medians)} only"
+        assert max(medians.values()) <= ONBOARD_TOLERANCE_M, medians
+        for name, proc in sw.procs.items():
+            assert proc.poll() is None, f"{name} exited"
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        for name in list(sw.procs):
+            proc = sw.procs.pop(name)
+            if proc.poll() is None:
+                proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        session.close()

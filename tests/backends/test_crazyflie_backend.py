@@ -76,7 +76,7 @@ async def linked(
 
 def test_registry_and_config_errors_name_the_field() -> None:
     assert load_backend("crazyflie") is CrazyflieBackend
-    for bad, field in [
+    bad_configs: list[tuple[dict[str, Any], str]] = [
         ({"uri": "http://x"}, "uri"),
         ({"mode": "both"}, "mode"),
         ({"odometry_period_ms": 15}, "odometry_period_ms"),
@@ -87,7 +87,8 @@ def test_registry_and_config_errors_name_the_field() -> None:
         # 25 peers with states: 5 + 25 + 100 log variables, beyond the firmware's 128.
         ({"onboard_peers": list(range(1, 26))}, "onboard_peers"),
         ({"colour": 1}, "colour"),
-    ]:
+    ]
+    for bad, field in bad_configs:
         with pytest.raises(ValueError, match=rf"^backends\.crazyflie\.{field}: "):
             CrazyflieBackend(bad, swarm="t", address=1)
     many = CrazyflieBackend({"onboard_peers": list(range(1, 25))}, swarm="t", address=1)

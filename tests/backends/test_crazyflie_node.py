@@ -9,6 +9,7 @@ node's own core never transmits.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 from typing import Any
 
@@ -22,6 +23,7 @@ from swarmd.config import NodeConfig
 from swarmd.emulators.crazyflie import FakeCrazyflie
 from swarmd.emulators.dw3000 import LoopbackRadio
 from swarmd.mac import wire
+from swarmd.mac.message import SenderState
 from swarmd.node import Node
 from tests.backends.test_crazyflie_backend import FAST, wait_for
 from tests.test_node import _Session
@@ -85,4 +87,35 @@ async def test_onboard_mode_publishes_the_firmwares_distances_and_never_transmit
         assert ranges[0] | {"t": 0} == expected
         assert node.frames_sent == 0 and node.core.counters.sent == 0
     finally:
+        await fake.close()
+
+
+async def test_onboard_mode_fuses_the_firmwares_distances_with_the_neighbours_states() -> None:
+    fake, _, node, session = await _node("onboard", onboard_peers=[2], onboard_period_ms=20,
+                                         onboard_state_period_ms=20)  # fmt: skip
+    neighbour = SenderState(-0.3, 0.2, 0.0, 1.5)
+    fake.neighbor_states[2] = neighbour
+
+    async def ranging() -> None:  # a distance that changes, as in flight
+        for i in itertools.count():
+            fake.distances_cm[2] = 300 + i % 7
+            await asyncio.sleep(0.03)
+
+    mover = asyncio.create_task(ranging())
+    try:
+        def fused() -> bool:
+            entity = session.entities.get("swarmd/demo/3/relpose")
+            return node.status().counters["estimation"]["fused"] >= 3 and entity is not None
+
+        await _run(node, fused)
+        status = node.status().counters["estimation"]
+        assert status["tracked"] == [2] and status["neighbor_states"] >= 1
+        assert status["rejected"].get("untracked", 0) <= 1  # at most one before the first state
+        assert node.estimation is not None and node.estimation.localizer is not None
+        assert node.estimation.localizer.peer_state(2) == neighbour
+        relpose = [json.loads(p) for p in session.entities["swarmd/demo/3/relpose"].puts]
+        assert any(e["peer"] == 2 for sample in relpose for e in sample["peers"])
+        assert node.frames_sent == 0
+    finally:
+        mover.cancel()
         await fake.close()

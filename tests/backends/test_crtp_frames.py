@@ -13,6 +13,8 @@ from swarmd.backends import crtp_frames as crtp
 from swarmd.backends.crtp_frames import (
     CHUNK_SIZE,
     MAX_MESSAGE_SIZE,
+    NEIGHBORS_PER_BLOCK,
+    NO_VALUE,
     PACKET_MTU,
     REASONS,
     ErrorCode,
@@ -22,8 +24,6 @@ from swarmd.backends.crtp_frames import (
     Hello,
     HelloReply,
     HostHeartbeat,
-    NEIGHBORS_PER_BLOCK,
-    NO_VALUE,
     LinkDecodeError,
     NeighborStates,
     OnboardDistances,
