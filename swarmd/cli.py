@@ -896,7 +896,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Speak CRTP on 127.0.0.1:PORT as cflib's udp driver expects: enough "
         "firmware for cflib to connect (TOC, log blocks, parameters), the swarmd app on the "
         "app channel (frames mode), odometry log variables from the world's truth, and with "
-        "--onboard the reference firmware's own ranging with Ranging.distTo<peer> variables. "
+        "--onboard the reference firmware's own ranging with Ranging.distTo<peer> variables "
+        "and the neighbours' states as neighbor.vx/vy/gz/h<peer>. "
         "A node with backend = \"crazyflie\" and uri = \"udp://127.0.0.1:PORT\" uses it. "
         "The radio is virtual node --address in the world. SIGUSR1 makes it go silent for "
         "--silence seconds (link loss). Runs until SIGTERM/SIGINT.",
