@@ -118,7 +118,12 @@ HW_AIRTIME_S = 0.001
 
 
 def _mean(values: Sequence[float]) -> float:
-    return statistics.fmean(values) if values else math.nan
+    return statistics.fmean(values)
+
+
+def _mean_or_none(values: Sequence[float]) -> float | None:
+    """The mean, or None when nothing was measured (a run that did not settle): JSON has no NaN."""
+    return statistics.fmean(values) if values else None
 
 
 def _std(values: Sequence[float]) -> float:
@@ -167,8 +172,8 @@ def run_scale(job: ScaleJob) -> dict[str, Any]:
         "curve": [
             (
                 snap.frame,
-                _mean([m.bit_count() for m in snap.send.values()]),
-                _mean([m.bit_count() for m in snap.candidates.values()]),
+                _mean_or_none([m.bit_count() for m in snap.send.values()]),
+                _mean_or_none([m.bit_count() for m in snap.candidates.values()]),
             )
             for snap in run.frames
         ],
@@ -199,7 +204,7 @@ def tdma_scalability(runs: int, seed: int, quick: bool, progress: bool) -> Outco
             neighbours = _mean([r["neighbors"] for r in mine])
             avg_ss = _mean([r["send_slots"] for r in mine])
             t_cycle = SLOT_S * n
-            avg_frames = _mean(frames)
+            avg_frames = _mean_or_none(frames)
             n_ss = avg_ss / t_cycle
             paper = PAPER_TABLE3[n]
             rows.append(
@@ -216,20 +221,22 @@ def tdma_scalability(runs: int, seed: int, quick: bool, progress: bool) -> Outco
                     "Density": n * math.pi * RANGE_M**2 / ARENA_M**2,
                     "Avg_Frames": avg_frames,
                     "Std_Frames": _std(frames),
-                    "Max_Frames": max(frames, default=math.nan),
-                    "frames_from_power_on": _mean([s + 2 for s in settled]),
+                    "Max_Frames": max(frames, default=None),
+                    "frames_from_power_on": _mean_or_none([s + 2 for s in settled]),
                     "Avg_sS": avg_ss,
                     "Std_sS": _std([r["send_slots"] for r in mine]),
                     "Std_sS_nodes": _mean([r["send_slots_std_nodes"] for r in mine]),
                     "T_Frame_cy": t_cycle,
-                    "Avg_T_Frame": 2 * avg_frames * t_cycle,
+                    "Avg_T_Frame": None if avg_frames is None else 2 * avg_frames * t_cycle,
                     "N_sS": n_ss,
                     "LN_sS": (1 + neighbours) * n_ss,
                     "Total_N_sS": n_ss * n,
                     "neighborhood_usage": _mean([r["usage"] for r in mine]),
                     "collisions": _mean([r["collisions"] for r in mine]),
                     "paper": paper,
-                    "frames_no_worse_than_paper": avg_frames <= paper["Avg_Frames"],
+                    "frames_no_worse_than_paper": (
+                        avg_frames is not None and avg_frames <= paper["Avg_Frames"]
+                    ),
                     "LN_sS_at_least_90pct": (1 + neighbours) * n_ss >= 0.9 / SLOT_S,
                 }
             )
@@ -258,13 +265,13 @@ def plot_scalability(rows: list[Row], series: dict[str, Any], path: Path) -> Non
     xs = range(len(sizes))
     for offset, mode, colour in ((-0.27, "priority", "tab:red"), (0.0, "paper", "tab:orange")):
         pts = {r["N_Nodes"]: r for r in rows if r["contention"] == mode}
-        ax2.bar([x + offset for x in xs], [pts[n]["Avg_Frames"] for n in sizes], 0.27,
+        ax2.bar([x + offset for x in xs], [pts[n]["Avg_Frames"] or 0.0 for n in sizes], 0.27,
                 yerr=[pts[n]["Std_Frames"] for n in sizes], color=colour,
                 label=f"swarmd, {mode} contention")  # fmt: skip
         ax3.bar([x + offset for x in xs], [pts[n]["LN_sS"] for n in sizes], 0.27, color=colour,
                 label=f"swarmd, {mode} contention")  # fmt: skip
         for x, n in zip(xs, sizes, strict=True):
-            if math.isnan(pts[n]["Avg_Frames"]):
+            if pts[n]["Avg_Frames"] is None:
                 ax2.annotate("did not settle", (x + offset, 0.5), rotation=90, ha="center",
                              va="bottom", fontsize=7)  # fmt: skip
     paper = {r["N_Nodes"]: r["paper"] for r in rows}
@@ -397,8 +404,8 @@ def _hardware_rows(
                 "start_frame": first[k]["start"],
                 "runs": len(results),
                 "settled_runs": len(done),
-                "reconverge_frames_mean": _mean(done),
-                "reconverge_frames_max": max(done, default=math.nan),
+                "reconverge_frames_mean": _mean_or_none(done),
+                "reconverge_frames_max": max(done, default=None),
                 "conflict_free_runs": sum(1 for r in results if not r["stages"][k]["conflicts"]),
                 "maximal_runs": sum(1 for r in results if not r["stages"][k]["idle_nodes"]),
                 "used_slots_mean": _mean([r["stages"][k]["used_slots"] for r in results]),

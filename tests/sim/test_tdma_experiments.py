@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from swarmd.sim.experiments import run_experiment
 
 
@@ -60,3 +62,26 @@ def test_bench_tdma_command() -> None:
     assert "40 nodes" in text and "0 conflicts" in text and "us per frame and node" in text
     assert main(["bench", "tdma", "--nodes", "1"], out=out) == 2
     assert main(["bench", "tdma", "--nodes", "many"], out=out) == 2
+
+
+def test_scalability_run_that_does_not_settle_writes_null(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """JSON has no NaN: what was not measured is null, and the picture still draws."""
+    from swarmd.sim import tdma_experiments
+
+    monkeypatch.setattr(tdma_experiments, "MAX_FRAMES", 2)  # too few for 100 nodes to settle
+    path = run_experiment("tdma-scalability", tmp_path, runs=None, seed=1, quick=True,
+                          progress=False)  # fmt: skip
+
+    def no_constants(name: str) -> None:
+        raise AssertionError(f"{name} in result.json")
+
+    rows = json.loads(path.read_text(), parse_constant=no_constants)["rows"]
+    unsettled = [r for r in rows if r["N_Nodes"] == 100]
+    assert unsettled and all(r["settled_runs"] == 0 for r in unsettled)
+    for row in unsettled:
+        assert row["Avg_Frames"] is None and row["Max_Frames"] is None
+        assert row["Avg_T_Frame"] is None and row["frames_from_power_on"] is None
+        assert row["frames_no_worse_than_paper"] is False
+    assert (tmp_path / "tdma-scalability.png").stat().st_size > 10_000
