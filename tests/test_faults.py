@@ -1,25 +1,38 @@
-"""Fault injection with real processes: a router restart, a node restart, a flooding neighbour.
+"""Fault injection with real processes: a router restart, a node restart, a flooding neighbour,
+a radio clock wrapping at 2^40 and a radio clock that jumps.
 
 The swarm is the one of tests/test_e2e_daemon.py (router, world, five nodes as
-``python -m swarmd`` processes), observed only through the public zenoh API.
+``python -m swarmd`` processes), observed only through the public zenoh API. The
+clock tests drive the world's fault control (``[faults] control``), which only
+their fixture turns on.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import signal
 import socket
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
+import pytest
 import zenoh
 
 from swarmd.backends.medium_wire import encode_tx
+from swarmd.bench_daemon import node_counters
 from swarmd.mac import wire
+from swarmd.mac.dstwr import TS_WRAP
 from swarmd.mac.ranging import SwarmRanging
+from swarmd.sim.clock import TICKS_PER_S
 from tests.test_e2e_daemon import NODES, SWARM, Swarm, all_pairs, swarm
 
 __all__ = ["swarm"]  # the fixture
+
+WRAP_S = TS_WRAP / TICKS_PER_S  # 17.2 s
+WITH_3 = {(3, a) for a in NODES if a != 3} | {(a, 3) for a in NODES if a != 3}
 
 
 def _endpoint_up(endpoint: str, timeout: float) -> float:
@@ -116,3 +129,173 @@ def test_a_neighbour_flooding_at_ten_times_the_rate_leaves_nodes_responsive(swar
     assert swarm.wait(lambda: 9 in {n["peer"] for n in swarm.neighbors[1]["neighbors"]}, 3.0)
     # ... and its memory stayed bounded.
     assert after - before < 30 * 1024, (before, after)
+
+
+# ------------------------------------------------------------------------- radio clocks
+
+
+@pytest.fixture
+def clock_swarm(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """Spawn the world of the ``swarm`` fixture with its fault control on (only here)."""
+    spawn_world = Swarm.spawn_world
+
+    def with_control(self: Swarm) -> None:
+        with monkeypatch.context() as env:  # the world's environment only, not the nodes'
+            env.setenv("SWARMD_FAULTS__CONTROL", "true")
+            spawn_world(self)
+
+    monkeypatch.setattr(Swarm, "spawn_world", with_control)
+    yield
+
+
+def _clock_control(session: zenoh.Session, request: dict[str, int]) -> dict[str, Any]:
+    """Ask the world to jump or set a clock; its reply (AssertionError on an error reply)."""
+    replies = list(session.get(f"swarmd/{SWARM}/world/control/clock",
+                               payload=json.dumps(request), timeout=5.0))  # fmt: skip
+    assert len(replies) == 1 and replies[0].ok is not None, replies
+    reply: dict[str, Any] = json.loads(replies[0].ok.payload.to_bytes())
+    return reply
+
+
+def _status(session: zenoh.Session) -> dict[int, dict[str, Any]]:
+    """Every node's ``status`` counters, by address."""
+    counters = node_counters(session, SWARM, len(NODES))
+    assert sorted(counters) == NODES, sorted(counters)
+    return counters
+
+
+def _refused(counters: dict[int, dict[str, Any]]) -> dict[int, int]:
+    """Distances each node's clock check refused so far, by address."""
+    return {a: c["distances_refused"]["clock-check"] for a, c in counters.items()}
+
+
+def _drops(counters: dict[int, dict[str, Any]]) -> dict[int, Any]:
+    """Everything a node counts as dropped or failed, by address."""
+    return {
+        a: (c["dropped"], c["tx_failed"], c["backend"]["dropped"], c["backend"]["tx_failed"])
+        for a, c in counters.items()
+    }
+
+
+def _resumed_with_3(swarm: Swarm, since: float, timeout: float) -> bool:
+    """Wait until every pair with node 3 (both ways) has ranged since ``since``."""
+    return swarm.wait(lambda: swarm.ranged_pairs(since) >= WITH_3, timeout)
+
+
+def _ranges_with_3(swarm: Swarm, since: float) -> list[dict[str, Any]]:
+    with swarm.lock:
+        return [r for r in swarm.ranges if r["_rx"] >= since and 3 in (r["node"], r["peer"])]
+
+
+def _error(swarm: Swarm, r: dict[str, Any]) -> float:
+    return abs(float(r["distance_m"]) - swarm.true_distance(r["node"], r["peer"]))
+
+
+def _largest_gap(ranges: list[dict[str, Any]], start: float, end: float) -> float:
+    """The longest time any pair with node 3 went without a distance in [start, end], s."""
+    worst = 0.0
+    for pair in WITH_3:
+        heard = sorted(r["_rx"] for r in ranges if (r["node"], r["peer"]) == pair
+                       and start <= r["_rx"] <= end)  # fmt: skip
+        times = [start, *heard, end]
+        worst = max(worst, max(b - a for a, b in itertools.pairwise(times)))
+    return worst
+
+
+def test_ranging_is_steady_across_a_40_bit_wrap(clock_swarm: None, swarm: Swarm) -> None:
+    """Node 3's counter set to 1 s before 2^40: every pair with it ranges on across the wrap."""
+    assert swarm.wait(lambda: all_pairs(NODES) <= swarm.ranged_pairs(0) and bool(swarm.truth), 5.0)
+    session = _session(swarm.endpoint)
+    try:
+        # Setting the counter is itself a jump (of ~2^39 ticks on average: the ToF filter
+        # drops the exchanges that straddle it). Let ranging with node 3 resume, and take
+        # the counters, before the wrap; on a slow host, set again.
+        for _ in range(3):
+            sent = time.monotonic()
+            reply = _clock_control(session, {"node": 3, "set_ticks": TS_WRAP - TICKS_PER_S})
+            wrap = sent + (TS_WRAP - reply["after_ticks"]) / TICKS_PER_S  # to within the RTT
+            resumed = _resumed_with_3(swarm, sent + 0.05, 3.0)
+            before = _status(session)
+            if resumed and time.monotonic() < wrap - 0.2:
+                break
+        else:
+            pytest.fail("ranging with node 3 did not resume within 0.8 s of a set, thrice")
+        time.sleep(max(0.0, wrap + 2.0 - time.monotonic()))
+        after = _status(session)
+        # The counter did wrap: it now reads about a second past 0.
+        reading = _clock_control(session, {"node": 3, "jump_ticks": 0})["before_ticks"]
+    finally:
+        session.close()
+    assert 0 < reading < 3 * TICKS_PER_S, reading
+    ranges = _ranges_with_3(swarm, wrap - 0.6)
+    assert ranges and min(r["_rx"] for r in ranges) < wrap - 0.3  # both sides of the wrap
+    late = [r for r in ranges if r["_rx"] > wrap]
+    assert len(late) > 0.5 * len(ranges)
+    errors = [_error(swarm, r) for r in ranges]
+    assert max(errors) <= 0.3, max(errors)
+    assert max(_error(swarm, r) for r in _ranges_with_3(swarm, sent)) <= 1.0
+    gap = _largest_gap(ranges, wrap - 0.5, wrap + 1.5)
+    assert gap < 1.0, gap
+    # Nothing refused, dropped or failed for the wrap, on any node.
+    assert _refused(after) == _refused(before)
+    assert _drops(after) == _drops(before)
+
+
+#: Jumps of node 3's counter, ticks: +-2000 ticks (31 ns) move a DS-TWR distance by metres
+#: yet pass every range filter, so only the clock check stands between them and a published
+#: distance; +-0.25 s (16e9 ticks) also restart the node's own clock estimate and send its
+#: soft delayed TX at once (world ``soft_moved``), and the ToF filter drops the exchanges.
+JUMPS = (2_000, -2_000, TICKS_PER_S // 4, -(TICKS_PER_S // 4))
+
+
+def _world_counters(session: zenoh.Session) -> dict[str, int]:
+    replies = list(session.get(f"swarmd/{SWARM}/world/stats", timeout=5.0))
+    assert replies and replies[0].ok is not None, replies
+    counters: dict[str, int] = json.loads(replies[0].ok.payload.to_bytes())["counters"]
+    return counters
+
+
+def test_a_clock_jump_is_refused_by_the_clock_check_and_ranging_resumes(
+    clock_swarm: None, swarm: Swarm
+) -> None:
+    """Node 3's counter jumps four times; no distance with it is a metre off, none stalls.
+
+    Ranging with node 3 resumes within about two of its periods (measured 0.20-0.26 s):
+    only the exchanges whose span (first to third transmission, two periods) straddles
+    the jump are refused, and a table trusts a new rate ratio after CLOCK_RESEED (3)
+    refusals in a row at most. The bound asserted, 3 s, is for a loaded host.
+    """
+    assert swarm.wait(lambda: all_pairs(NODES) <= swarm.ranged_pairs(0) and bool(swarm.truth), 5.0)
+    session = _session(swarm.endpoint)
+    try:
+        time.sleep(1.0)
+        start = time.monotonic()
+        # Normal ranging refuses nothing.
+        assert _refused(_status(session)) == dict.fromkeys(NODES, 0)
+        resumed_after: list[float] = []
+        refusals: list[dict[int, int]] = []
+        moved: list[int] = []
+        for jump in JUMPS:
+            counters, world = _refused(_status(session)), _world_counters(session)
+            at = time.monotonic()
+            reply = _clock_control(session, {"node": 3, "jump_ticks": jump})
+            assert reply["jump_ticks"] == jump
+            assert _resumed_with_3(swarm, at + 0.05, 3.0), jump
+            resumed_after.append(time.monotonic() - at)
+            time.sleep(1.0)
+            now, world_now = _refused(_status(session)), _world_counters(session)
+            refusals.append({a: now[a] - counters[a] for a in NODES})
+            moved.append(world_now["soft_moved"] - world["soft_moved"])
+            assert world_now["late"] == world["late"]  # soft delayed TX: never refused late
+    finally:
+        session.close()
+    ranges = _ranges_with_3(swarm, start)
+    assert len(ranges) > 300
+    errors = [_error(swarm, r) for r in ranges]
+    assert max(errors) <= 1.0, max(errors)
+    assert max(resumed_after) < 3.0, resumed_after
+    for jump, refused, soft_moved in zip(JUMPS, refusals, moved, strict=True):
+        if abs(jump) < 10_000:  # only the clock check can stop these: it did, and counted it
+            assert refused[3] > 0 and sum(refused.values()) > refused[3], (jump, refused)
+        else:  # node 3's clock estimate was 0.25 s off until its next stamp
+            assert soft_moved > 0, (jump, soft_moved)
