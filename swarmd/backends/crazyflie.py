@@ -82,6 +82,7 @@ from swarmd.backends.crtp_frames import (
     DEFAULT_DISTANCE_VARIABLE,
     DEFAULT_NEIGHBOR_VARIABLE,
     MAX_TX_FRAME,
+    NEIGHBOR_FIELDS,
     NEIGHBORS_PER_BLOCK,
     ODOMETRY_VARIABLES,
     ErrorMsg,
@@ -216,7 +217,7 @@ def _log_budget(peers: int, *, odometry: bool, states: bool) -> tuple[int, int]:
         variables += len(ODOMETRY_VARIABLES)
     if states:
         blocks += -(-peers // NEIGHBORS_PER_BLOCK)
-        variables += 4 * peers
+        variables += len(NEIGHBOR_FIELDS) * peers
     return blocks, variables
 
 
