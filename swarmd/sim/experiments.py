@@ -192,19 +192,25 @@ def plot_table1(rows: list[Row], series: dict[str, Any], path: Path) -> None:
 #: fig13's TDMA rows: the shortest slot the receive path keeps up with at 25 nodes (one frame
 #: per slot against 0.65 ms of processing + 1 ms of task sleep), so n nodes send every n × 1.7 ms.
 FIG13_TDMA_SLOT_MS = 1.7
+#: And the paper's rate: 25 nodes in 2.4 ms slots send every 60 ms, the mean of U[40, 80] ms.
+FIG13_TDMA_PAPER_SLOT_MS = 2.4
 
 
 def fig13_density(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
     """Seed 000 Fig. 13: SRv2 vs SRv1 vs DS-TWR, 5..25 static drones, U[40, 80] ms, k = 4.
 
     Then SRv2 over TDMA (issue 5): n fully connected nodes in n slots of
-    :data:`FIG13_TDMA_SLOT_MS`, each sending in its own slot of both cycles (mean
-    period n × slot), beside SRv2 over random access at the same mean period
-    (U[2/3, 4/3] × period), on the same geometry, clocks and seeds.
+    :data:`FIG13_TDMA_SLOT_MS` (and at 25 nodes of :data:`FIG13_TDMA_PAPER_SLOT_MS`),
+    each sending in its own slot of both cycles (two per frame of 2n slots: mean period
+    n × slot), beside SRv2 over random access at the same mean period (U[2/3, 4/3] ×
+    period), on the same geometry, clocks and seeds. ``gain_ceiling``: the gain if every
+    frame TDMA sent to a peer became a distance (SRv2 computes at most one per reception).
     """
     duration = 5.0 if quick else 30.0
     sizes = [5, 25] if quick else [5, 10, 15, 20, 25]
-    tdma_sizes = [25] if quick else [15, 25]
+    tdma_runs = [(25, FIG13_TDMA_SLOT_MS)]
+    if not quick:
+        tdma_runs = [(15, FIG13_TDMA_SLOT_MS), *tdma_runs, (25, FIG13_TDMA_PAPER_SLOT_MS)]
     protocols = ["srv2", "srv1", "ieee"]
     jobs = [
         Run(
@@ -221,18 +227,18 @@ def fig13_density(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
         for p in protocols
         for r in range(runs)
     ]
-    for n in tdma_sizes:
-        period = n * FIG13_TDMA_SLOT_MS
+    for n, slot_ms in tdma_runs:
+        period = n * slot_ms
         for mac in ("tdma", "aloha"):
             jobs += [
                 Run(
-                    (n, f"srv2-{mac}-matched", r),
+                    (n, f"srv2-{mac}-matched-{slot_ms}", r),
                     scenario(
                         nodes=n,
                         duration_s=duration,
                         mac=mac,
                         ranging={"protocol": "srv2", "k": 4},
-                        tdma={"slot_ms": FIG13_TDMA_SLOT_MS},
+                        tdma={"slot_ms": slot_ms},
                         schedule={
                             "model": "uniform",
                             "min_ms": period * 2 / 3,
@@ -258,17 +264,23 @@ def fig13_density(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
             "distances_per_s": _mean(
                 [res["totals"]["distances"]["total"] / res["duration_s"] for res in mine]
             ),
+            "sent_to_peers_per_s": _mean(
+                [res["totals"]["frames_sent_to_peers"] / res["duration_s"] for res in mine]
+            ),
             "runs": len(mine),
         }
 
     rows = [row(n, p, p, "aloha", 60.0) for n in sizes for p in protocols]
-    for n in tdma_sizes:
-        period = n * FIG13_TDMA_SLOT_MS
-        tdma = row(n, "srv2-tdma-matched", "srv2", "tdma", period)
-        aloha = row(n, "srv2-aloha-matched", "srv2", "aloha", period)
-        tdma["vs_aloha"] = (
-            tdma["distances_per_s"] / aloha["distances_per_s"] if aloha["distances_per_s"] else 0.0
-        )
+    for n, slot_ms in tdma_runs:
+        period = n * slot_ms
+        tdma = row(n, f"srv2-tdma-matched-{slot_ms}", "srv2", "tdma", period)
+        aloha = row(n, f"srv2-aloha-matched-{slot_ms}", "srv2", "aloha", period)
+        for r in (tdma, aloha):
+            r["matched"] = True
+            r["slot_ms"] = slot_ms
+        best = aloha["distances_per_s"]
+        tdma["vs_aloha"] = tdma["distances_per_s"] / best if best else 0.0
+        tdma["gain_ceiling"] = tdma["sent_to_peers_per_s"] / best if best else 0.0
         rows += [tdma, aloha]
     return rows, {}
 
@@ -278,7 +290,7 @@ def plot_fig13(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.2))
     colours = {"srv2": "tab:red", "srv1": "tab:blue", "ieee": "tab:gray"}
     names = {"srv2": "SRv2", "srv1": "SRv1", "ieee": "DS-TWR (802.15.4z)"}
-    paper_rows = [r for r in rows if r["mac"] == "aloha" and r.get("period_ms", 60.0) == 60.0]
+    paper_rows = [r for r in rows if r["mac"] == "aloha" and not r.get("matched")]
     for p, colour in colours.items():
         pts = [r for r in paper_rows if r["protocol"] == p]
         xs = [r["nodes"] for r in pts]
@@ -291,14 +303,17 @@ def plot_fig13(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     ax.set_ylabel("rate")
     ax.set_ylim(0, 1.05)
     ax.grid(alpha=0.3)
-    tdma = [r for r in rows if r["mac"] == "tdma"]
-    if tdma:
-        label = f"SRv2 over TDMA ({FIG13_TDMA_SLOT_MS} ms slots)"
+    for slot_ms, colour in ((FIG13_TDMA_SLOT_MS, "tab:green"),
+                            (FIG13_TDMA_PAPER_SLOT_MS, "tab:purple")):  # fmt: skip
+        tdma = [r for r in rows if r["mac"] == "tdma" and r.get("slot_ms") == slot_ms]
+        if not tdma:
+            continue
+        label = f"SRv2 over TDMA ({slot_ms} ms slots)"
         ax.plot([r["nodes"] for r in tdma], [r["ranging_rate"] for r in tdma], "s",
-                color="tab:green", label=label)  # fmt: skip
-        matched = [r for r in rows if r["mac"] == "aloha" and r["period_ms"] != 60.0]
+                color=colour, label=label)  # fmt: skip
+        matched = [r for r in rows if r["mac"] == "aloha" and r.get("slot_ms") == slot_ms]
         ax.plot([r["nodes"] for r in matched], [r["ranging_rate"] for r in matched], "s",
-                mfc="none", color="tab:green", label="SRv2 random access, same rate")  # fmt: skip
+                mfc="none", color=colour, label="SRv2 random access, same rate")  # fmt: skip
     srv2 = {r["nodes"]: r["ranging_rate"] for r in paper_rows if r["protocol"] == "srv2"}
     srv1 = {r["nodes"]: r["ranging_rate"] for r in paper_rows if r["protocol"] == "srv1"}
     ax2 = ax.twinx()

@@ -44,12 +44,12 @@ def test_fig13_density(tmp_path: Path) -> None:
     # SRv2 over TDMA beside SRv2 over random access at the same mean period (5 s runs:
     # the unsynchronised first frames weigh more than in the full run).
     (tdma,) = [r for r in got if r["nodes"] == 25 and r["mac"] == "tdma"]
-    (aloha,) = [
-        r for r in got if r["nodes"] == 25 and r["mac"] == "aloha" and r["period_ms"] != 60.0
-    ]
+    (aloha,) = [r for r in got if r["nodes"] == 25 and r["mac"] == "aloha" and r.get("matched")]
     assert tdma["period_ms"] == aloha["period_ms"]
     assert float(tdma["reception_rate"]) >= 0.93
     assert float(tdma["distances_per_s"]) >= 1.2 * float(aloha["distances_per_s"])
+    # What it could gain at most: one distance per frame sent (SRv2's ceiling).
+    assert float(tdma["vs_aloha"]) <= float(tdma["gain_ceiling"])
 
 
 def test_fig10_mismatch(tmp_path: Path) -> None:
