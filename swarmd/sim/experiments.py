@@ -303,17 +303,17 @@ def plot_fig13(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     ax.set_ylabel("rate")
     ax.set_ylim(0, 1.05)
     ax.grid(alpha=0.3)
-    for slot_ms, colour in ((FIG13_TDMA_SLOT_MS, "tab:green"),
-                            (FIG13_TDMA_PAPER_SLOT_MS, "tab:purple")):  # fmt: skip
+    for slot_ms, colour, dx in ((FIG13_TDMA_SLOT_MS, "tab:green", 0.0),
+                                (FIG13_TDMA_PAPER_SLOT_MS, "tab:purple", 0.5)):  # fmt: skip
         tdma = [r for r in rows if r["mac"] == "tdma" and r.get("slot_ms") == slot_ms]
         if not tdma:
             continue
-        label = f"SRv2 over TDMA ({slot_ms} ms slots)"
-        ax.plot([r["nodes"] for r in tdma], [r["ranging_rate"] for r in tdma], "s",
+        label = f"SRv2 over TDMA, {slot_ms} ms slots"
+        ax.plot([r["nodes"] + dx for r in tdma], [r["ranging_rate"] for r in tdma], "s",
                 color=colour, label=label)  # fmt: skip
         matched = [r for r in rows if r["mac"] == "aloha" and r.get("slot_ms") == slot_ms]
-        ax.plot([r["nodes"] for r in matched], [r["ranging_rate"] for r in matched], "s",
-                mfc="none", color=colour, label="SRv2 random access, same rate")  # fmt: skip
+        ax.plot([r["nodes"] + dx for r in matched], [r["ranging_rate"] for r in matched], "s",
+                mfc="none", color=colour, label="SRv2 random access at that rate")  # fmt: skip
     srv2 = {r["nodes"]: r["ranging_rate"] for r in paper_rows if r["protocol"] == "srv2"}
     srv1 = {r["nodes"]: r["ranging_rate"] for r in paper_rows if r["protocol"] == "srv1"}
     ax2 = ax.twinx()
