@@ -577,7 +577,8 @@ def build_parser() -> argparse.ArgumentParser:
         '({"experiment": NAME, "rows": [...]}) and DIR/NAME.png. '
         "Experiments: table1-reception, fig13-density, fig10-mismatch, accuracy-motion, "
         "bus-boarding, network-map, ekf-convergence, ekf-unobservable, formation-13, "
-        "tdma-scalability, tdma-join-leave, tdma-multihop (see docs/experiments.md).",
+        "tdma-scalability, tdma-join-leave, tdma-multihop, daemon-formation (see "
+        "docs/experiments.md).",
     )
     p.add_argument("name", help="experiment name")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from swarmd.daemon_formation import daemon_formation, plot_daemon_formation
 from swarmd.mac.events import DistanceMeasured
 from swarmd.sim.engine import Simulation
 from swarmd.sim.estimation_experiments import (
@@ -593,6 +594,7 @@ EXPERIMENTS: dict[str, Experiment] = {
     "tdma-scalability": Experiment(tdma_scalability, plot_scalability, 30),
     "tdma-join-leave": Experiment(tdma_join_leave, plot_join_leave, 20),
     "tdma-multihop": Experiment(tdma_multihop, plot_multihop, 20),
+    "daemon-formation": Experiment(daemon_formation, plot_daemon_formation, 3),
 }
 
 
