@@ -10,7 +10,11 @@ time after warm-up (the first ``warmup_s``):
   warm-up;
 * **tasks and threads**: no node gains any after warm-up;
 * **accounting**: at every sample, every node's counters add up (frames
-  received = processed + dropped by reason) and never go backwards.
+  received = processed + dropped by reason) and never go backwards;
+* **clocks**: no distance refused by the clock check (``status``
+  ``distances_refused``), over every node's 40-bit wraps (one per 17.2 s, ~35
+  per node in 10 minutes): wrap-unsafe arithmetic anywhere on the path shows as
+  refusals at the wraps (tests/test_faults.py; static nodes refuse nothing else).
 
 Not part of ``make test`` (10 minutes); docs/reliability.md has the command and
 the last result.
@@ -25,10 +29,14 @@ from pathlib import Path
 from typing import Any, Final, TextIO
 
 from swarmd.bench_daemon import SwarmProcesses, free_port, node_counters, open_client_session
+from swarmd.mac.dstwr import TS_WRAP
 from swarmd.progress import progress_bar
+from swarmd.sim.clock import TICKS_PER_S
 
 #: Memory may move this much (fraction) after warm-up.
 MAX_RSS_GROWTH: Final = 0.10
+#: A DW3000 counter's wrap period, s (2^40 ticks).
+WRAP_S: Final = TS_WRAP / TICKS_PER_S
 
 
 def _proc_status(pid: int) -> tuple[int, int]:
@@ -54,16 +62,20 @@ class NodeSeries:
     os_threads: list[int] = field(default_factory=list)
     tasks: list[int] = field(default_factory=list)
     received: list[int] = field(default_factory=list)
+    #: Distances its clock check refused so far, at each sample.
+    clock_refused: list[int] = field(default_factory=list)
     unbalanced: int = 0
     backwards: int = 0
 
 
 def _verdict(series: dict[int, NodeSeries], warmup_s: float) -> dict[str, Any]:
     worst_growth, grew_tasks, grew_threads, unbalanced, backwards = 0.0, [], [], 0, 0
+    clock_refused = 0
     for addr, s in series.items():
         after = [i for i, t in enumerate(s.t) if t >= warmup_s]
         unbalanced += s.unbalanced
         backwards += s.backwards
+        clock_refused += s.clock_refused[-1] if s.clock_refused else 0
         if len(after) < 2:
             continue
         base = s.rss_kib[after[0]]
@@ -80,11 +92,13 @@ def _verdict(series: dict[int, NodeSeries], warmup_s: float) -> dict[str, Any]:
         "nodes_gaining_threads": grew_threads,
         "samples_not_adding_up": unbalanced,
         "counters_going_backwards": backwards,
+        "clock_refused": clock_refused,
         "ok": worst_growth <= MAX_RSS_GROWTH
         and not grew_tasks
         and not grew_threads
         and unbalanced == 0
-        and backwards == 0,
+        and backwards == 0
+        and clock_refused == 0,
     }
 
 
@@ -117,6 +131,7 @@ def _sample(
         if s.received and received < s.received[-1]:
             s.backwards += 1
         s.received.append(received)
+        s.clock_refused.append(int(c.get("distances_refused", {}).get("clock-check", 0)))
     world_rss.append(_proc_status(procs.procs["world"].pid)[0])
 
 
@@ -169,6 +184,8 @@ def run_soak(
         f"gaining threads: {verdict['nodes_gaining_threads'] or 'none'}\n"
         f"  samples whose counters did not add up: {verdict['samples_not_adding_up']}; "
         f"counters going backwards: {verdict['counters_going_backwards']}\n"
+        f"  distances refused by the clock check: {verdict['clock_refused']} "
+        f"(each node's 40-bit clock wrapped ~{duration_s / WRAP_S:.0f} times)\n"
         f"  verdict: {'PASS' if verdict['ok'] else 'FAIL'}\n"
     )
     if json_out is not None:

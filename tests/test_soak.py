@@ -21,6 +21,7 @@ def test_short_soak_samples_every_node_and_passes(tmp_path: Path) -> None:
         assert s["received"][-1] > s["received"][0] > 0  # it was ranging all along
         assert min(s["tasks"]) >= 1 and min(s["os_threads"]) >= 1
     assert doc["verdict"]["samples_not_adding_up"] == 0
+    assert doc["verdict"]["clock_refused"] == 0 and "clock check: 0" in out.getvalue()
 
 
 def test_the_verdict_catches_leaks_and_bad_accounting() -> None:
@@ -36,5 +37,9 @@ def test_the_verdict_catches_leaks_and_bad_accounting() -> None:
     assert not _verdict({1: node([100, 105, 115, 125], [5] * 4)}, warmup_s=1.0)["rss_ok"]
     assert _verdict({1: node([100, 101, 101, 101], [5, 5, 6, 7])}, 1.0)["nodes_gaining_tasks"]
     assert not _verdict({1: node([100] * 4, [5] * 4, unbalanced=1)}, 1.0)["ok"]
+    refusing = node([100] * 4, [5] * 4)
+    refusing.clock_refused = [0, 0, 2, 2]
+    assert _verdict({1: refusing}, 1.0)["clock_refused"] == 2
+    assert not _verdict({1: refusing}, 1.0)["ok"]
     # Growth during warm-up does not count.
     assert _verdict({1: node([50, 100, 101, 100], [3, 5, 5, 5])}, warmup_s=1.0)["ok"]
