@@ -14,7 +14,6 @@ import json
 import signal
 import socket
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -135,8 +134,8 @@ def test_a_neighbour_flooding_at_ten_times_the_rate_leaves_nodes_responsive(swar
 
 
 @pytest.fixture
-def clock_swarm(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
-    """Spawn the world of the ``swarm`` fixture with its fault control on (only here)."""
+def clock_swarm(monkeypatch: pytest.MonkeyPatch, request: pytest.FixtureRequest) -> Swarm:
+    """The ``swarm`` fixture's swarm, its world spawned with the fault control on (only here)."""
     spawn_world = Swarm.spawn_world
 
     def with_control(self: Swarm) -> None:
@@ -145,7 +144,8 @@ def clock_swarm(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
             spawn_world(self)
 
     monkeypatch.setattr(Swarm, "spawn_world", with_control)
-    yield
+    swarm: Swarm = request.getfixturevalue("swarm")  # after the patch
+    return swarm
 
 
 def _clock_control(session: zenoh.Session, request: dict[str, int]) -> dict[str, Any]:
@@ -202,8 +202,9 @@ def _largest_gap(ranges: list[dict[str, Any]], start: float, end: float) -> floa
     return worst
 
 
-def test_ranging_is_steady_across_a_40_bit_wrap(clock_swarm: None, swarm: Swarm) -> None:
+def test_ranging_is_steady_across_a_40_bit_wrap(clock_swarm: Swarm) -> None:
     """Node 3's counter set to 1 s before 2^40: every pair with it ranges on across the wrap."""
+    swarm = clock_swarm
     assert swarm.wait(lambda: all_pairs(NODES) <= swarm.ranged_pairs(0) and bool(swarm.truth), 5.0)
     session = _session(swarm.endpoint)
     try:
@@ -256,7 +257,7 @@ def _world_counters(session: zenoh.Session) -> dict[str, int]:
 
 
 def test_a_clock_jump_is_refused_by_the_clock_check_and_ranging_resumes(
-    clock_swarm: None, swarm: Swarm
+    clock_swarm: Swarm,
 ) -> None:
     """Node 3's counter jumps four times; no distance with it is a metre off, none stalls.
 
@@ -265,6 +266,7 @@ def test_a_clock_jump_is_refused_by_the_clock_check_and_ranging_resumes(
     the jump are refused, and a table trusts a new rate ratio after CLOCK_RESEED (3)
     refusals in a row at most. The bound asserted, 3 s, is for a loaded host.
     """
+    swarm = clock_swarm
     assert swarm.wait(lambda: all_pairs(NODES) <= swarm.ranged_pairs(0) and bool(swarm.truth), 5.0)
     session = _session(swarm.endpoint)
     try:
