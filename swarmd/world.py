@@ -58,7 +58,9 @@ random spot in ``mobility.box_m`` (other addresses).
 Drones. With ``[drones]`` enabled, nodes 1..``nodes`` are virtual quadrotors
 (:class:`~swarmd.sim.drones.DroneSwarm`) that take off where the mobility model
 puts them, with random headings, fly seed 001's Eq. (10) initialization
-manoeuvre and then a random flight (or hover). Truth then carries their yaws
+manoeuvre and then a random flight (or hover, or a formation in which the
+followers fly on the relpose their own nodes publish: :mod:`swarmd.world_formation`,
+with a ``formation`` section in ``world/stats``). Truth then carries their yaws
 too, and every ``1/odometry_hz`` the world publishes one odometry bundle
 (``.../medium/odometry``, :mod:`swarmd.backends.medium_wire`) with each drone's
 mean odometry since the previous one: one put per period for the whole swarm,
