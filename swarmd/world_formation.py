@@ -101,26 +101,12 @@ class LeaderEstimate:
     def pose(self, peer: int, now: float | None = None) -> RelativePose | None:
         """The leader's estimate extrapolated to ``now``; None if missing or stale."""
         link = self._link
-        if peer != link.leader:
-            return None
-        ekf = link._estimates.get(self.follower)
-        if ekf is None:
-            return None
-        if now is None or now <= ekf.t:
-            return ekf.pose()
-        if now - ekf.t > link.max_age_s:
-            return None
-        own = link._states.get(self.follower)
-        lead = link._states.get(peer)
-        if own is None or lead is None:
-            return ekf.pose()  # nothing to extrapolate with: held
-        inputs = RelativeInputs(own.vx, own.vy, own.yaw_rate, lead.vx, lead.vy, lead.yaw_rate)
-        return ekf.extrapolate(inputs, now)
+        return link.estimate(self.follower, now) if peer == link.leader else None
 
     def peer_state(self, peer: int) -> SenderState | None:
         """The leader's latest odometry, as its node shares it (the module doc)."""
         link = self._link
-        return link._states.get(peer) if peer == link.leader else None
+        return link.odometry_of(peer) if peer == link.leader else None
 
 
 class FormationLink:
@@ -187,6 +173,30 @@ class FormationLink:
             self.source(follower), self.leader, [(0.0, self.places[follower])],
             gain=self.gain, max_speed_m_s=self.max_speed_m_s,
         )  # fmt: skip
+
+    def estimate(self, follower: int, now: float | None = None) -> RelativePose | None:
+        """``follower``'s latest estimate of the leader, extrapolated to ``now``.
+
+        None without one, or when it is older than ``max_age_s`` at ``now``; held
+        (not extrapolated) before both drones' odometry has been seen.
+        """
+        ekf = self._estimates.get(follower)
+        if ekf is None:
+            return None
+        if now is None or now <= ekf.t:
+            return ekf.pose()
+        if now - ekf.t > self.max_age_s:
+            return None
+        own = self._states.get(follower)
+        lead = self._states.get(self.leader)
+        if own is None or lead is None:
+            return ekf.pose()
+        inputs = RelativeInputs(own.vx, own.vy, own.yaw_rate, lead.vx, lead.vy, lead.yaw_rate)
+        return ekf.extrapolate(inputs, now)
+
+    def odometry_of(self, addr: int) -> SenderState | None:
+        """Drone ``addr``'s latest odometry record, as the world published it."""
+        return self._states.get(addr)
 
     # -- inputs ------------------------------------------------------------------------------
 
