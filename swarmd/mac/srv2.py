@@ -126,6 +126,7 @@ class NeighborTable:
         "clock_ratio",
         "clock_refusals",
         "clock_rejected",
+        "clock_span",
         "distance_m",
         "expiry",
         "last_rx_time",
@@ -157,6 +158,9 @@ class NeighborTable:
         self.ranged = 0
         #: Our clock's rate over the neighbour's, from the latest exchange (clock check).
         self.clock_ratio: float | None = None
+        #: The span (our ticks) that ratio was measured over: its error is about the
+        #: timestamp noise over this span, so a longer span tests it with more slack.
+        self.clock_span = 0
         #: Distances refused because the clocks disagreed (a jump, a bad timestamp), in
         #: total and in a row.
         self.clock_rejected = 0
@@ -212,8 +216,11 @@ class NeighborTable:
             return None
         ratio = ours / theirs
         previous = self.clock_ratio
+        # The trusted ratio came from a span of its own: timestamp noise over that span,
+        # projected onto a longer one (a TDMA slot pair 3 ms apart, then a whole cycle),
+        # grows in proportion.
         if previous is not None and abs(ours - theirs * previous) > (
-            ours * max_ppm * 1e-6 + CLOCK_SLACK_TICKS
+            ours * max_ppm * 1e-6 + CLOCK_SLACK_TICKS * max(1.0, ours / max(1, self.clock_span))
         ):
             # Keep the trusted ratio: the next exchanges may still straddle the jump.
             # Only a lasting change (CLOCK_RESEED refusals in a row) replaces it.
@@ -221,9 +228,11 @@ class NeighborTable:
             self.clock_refusals += 1
             if self.clock_refusals >= CLOCK_RESEED:
                 self.clock_ratio = ratio
+                self.clock_span = ours
                 self.clock_refusals = 0
             return None
         self.clock_ratio = ratio
+        self.clock_span = ours
         self.clock_refusals = 0
         return result
 

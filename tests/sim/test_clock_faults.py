@@ -8,6 +8,8 @@ import statistics
 import pytest
 
 from swarmd.mac.dstwr import TICK_S, TS_MASK, TS_WRAP
+from swarmd.mac.events import RangingKind
+from swarmd.mac.srv2 import RangingTable, TableOptions
 from swarmd.sim.clock import NodeClock
 from swarmd.sim.engine import Simulation
 from swarmd.sim.scenario import parse_scenario
@@ -94,3 +96,29 @@ def test_the_clock_check_refuses_nothing_in_normal_flight() -> None:
     sim.run()
     refused = sum(t.clock_rejected for n in sim.nodes.values() for t in n.core._tables.values())
     assert refused == 0 and len(errors) > 2000
+
+
+def _exchange(table: RangingTable, ours: int, ratio: float, error: int) -> bool:
+    """One regular exchange whose spans are ``ours`` (our clock) and ours / ratio + error."""
+    theirs = round(ours / ratio) + error
+    stamps = (1000, 5000, 0, 0, (1000 + ours) & TS_MASK, (5000 + theirs) & TS_MASK)
+    return table._distance(200, RangingKind.REGULAR, 1, 0.0, stamps) is not None
+
+
+def test_the_clock_check_allows_for_a_ratio_taken_over_a_shorter_span() -> None:
+    """TDMA pairs alternate a 3 ms span (a neighbour's slot next to ours) and a whole cycle.
+
+    The ratio from the 3 ms span carries its timestamp noise (1e-7 for 20 ticks);
+    over a 300 ms span that is some 2000 ticks, which a fixed allowance would refuse as a
+    clock jump. The same 2000 ticks over equal spans are a jump, and are refused.
+    """
+    opts = TableOptions(max_clock_ppm=0.05)
+    ratio = 1 + 2e-6  # 2 ppm apart: constant, as crystals are over a second
+    short, long = round(0.003 / TICK_S), round(0.3 / TICK_S)
+    table = RangingTable(7, opts)
+    assert _exchange(table, short, ratio, 20)  # seeds the ratio, 20 ticks of noise in it
+    assert _exchange(table, long, ratio, -20)  # noise, not a jump: kept
+    jumped = RangingTable(7, opts)
+    assert _exchange(jumped, short, ratio, 0)
+    assert not _exchange(jumped, short, ratio, 2000)  # a 2000-tick jump inside a 3 ms span
+    assert jumped.clock_rejected == 1
