@@ -90,6 +90,9 @@ TX_LEAD_S: Final = 0.005
 #: asyncio may run a timer this much before its time; a deadline this close counts as due, s.
 _EARLY_S: Final = 1e-6
 _LATE_TICKS: Final = round(LATE_TX_S * TICKS_PER_S)
+#: A delayed TX is "at its time" when on air within this of the instant asked for: the
+#: DW3000 schedules in units of 512 ticks (8 ns), ignoring the low 9 bits of the time.
+_AT_TIME_TICKS: Final = 512
 
 
 def _slots(mask: int) -> list[int]:
@@ -253,6 +256,10 @@ class Node:
         self.late_tx = 0
         #: Frames handed over in time that the radio still sent > LATE_TX_S after at_ts.
         self.late_on_air = 0
+        #: Delayed TX on air at the radio time asked for (within 8 ns), and elsewhere: how
+        #: exactly TDMA slots are met, whatever the loop's jitter.
+        self.delayed_tx_at_time = 0
+        self.delayed_tx_moved = 0
         self.tx_failed: dict[str, int] = {}
         self._lag_max = 0.0
         self._started_mono = 0.0
@@ -468,8 +475,14 @@ class Node:
                 return
             seq, at_ts = pending
             if event.status == "ok" and event.tx_ts is not None:
-                if at_ts is not None and _signed_ticks(event.tx_ts - at_ts) > _LATE_TICKS:
-                    self.late_on_air += 1  # handed over in time, yet on air late (moved)
+                if at_ts is not None:
+                    off = _signed_ticks(event.tx_ts - at_ts)
+                    if abs(off) <= _AT_TIME_TICKS:
+                        self.delayed_tx_at_time += 1
+                    else:
+                        self.delayed_tx_moved += 1
+                    if off > _LATE_TICKS:
+                        self.late_on_air += 1  # handed over in time, yet on air late (moved)
                 self.core.tx_done(seq, event.tx_ts, now)
             else:
                 self.tx_failed[event.status] = self.tx_failed.get(event.status, 0) + 1
@@ -701,6 +714,7 @@ class Node:
                 "frames_sent": self.frames_sent,
                 "late_tx": self.late_tx,
                 "late_on_air": self.late_on_air,
+                "delayed_tx": {"at_time": self.delayed_tx_at_time, "moved": self.delayed_tx_moved},
                 "tx_failed": dict(self.tx_failed),
                 "frames_received": self.core.counters.received,
                 "frames_processed": self.core.counters.processed,

@@ -38,6 +38,18 @@ class Swarm:
         self.tdma: dict[int, TdmaPayload] = {}
         self.ranges: set[tuple[int, int]] = set()
         self.truth: dict[int, list[float]] = {}
+        self.session: Any = None
+
+    def delayed_tx(self) -> dict[str, int]:
+        """Every node's delayed-TX counters (status queryable), summed."""
+        total = {"at_time": 0, "moved": 0}
+        for addr in NODES:
+            replies = list(self.session.get(f"swarmd/{SWARM}/{addr}/status", timeout=5.0))
+            assert replies and replies[0].ok, addr
+            counters = json.loads(replies[0].ok.payload.to_bytes())["counters"]["delayed_tx"]
+            for k in total:
+                total[k] += counters[k]
+        return total
 
     def spawn(self, *args: str, env: dict[str, str] | None = None) -> None:
         self.procs.append(
@@ -84,7 +96,7 @@ def swarm() -> Iterator[Swarm]:
     cfg.insert_json5("connect/endpoints", json.dumps([sw.endpoint]))
     cfg.insert_json5("connect/timeout_ms", "-1")
     cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(cfg)
+    session = sw.session = zenoh.open(cfg)
     subs = [
         session.declare_subscriber(f"swarmd/{SWARM}/{what}", sw.on_sample)
         for what in ("*/tdma", "*/range", "world/truth")
@@ -108,6 +120,7 @@ def swarm() -> Iterator[Swarm]:
 
 def test_eight_nodes_converge_to_a_conflict_free_schedule_and_range_in_it(swarm: Swarm) -> None:
     assert wait(swarm.settled, 60), {a: (p.send_slots, p.converged) for a, p in swarm.tdma.items()}
+    before = swarm.delayed_tx()
     time.sleep(1.0)  # a few more frames: the schedule must hold
     with swarm.lock:
         tdma = dict(swarm.tdma)
@@ -139,3 +152,10 @@ def test_eight_nodes_converge_to_a_conflict_free_schedule_and_range_in_it(swarm:
     assert set(rows) == set(NODES), shown
     for addr, cells in rows.items():
         assert [s + 1 for s, c in enumerate(cells) if c == "#"] == schedule[addr], shown
+    # Slots are met by the radio's delayed TX: on air at the radio time asked for (to the
+    # DW3000's 8 ns), not when the event loop happened to run.
+    after = swarm.delayed_tx()
+    at_time = after["at_time"] - before["at_time"]
+    moved = after["moved"] - before["moved"]
+    assert at_time > 8 * 2 * 3  # every node, both cycles, several frames
+    assert moved <= 0.05 * (at_time + moved), (at_time, moved)
