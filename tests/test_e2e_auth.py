@@ -20,11 +20,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import zenoh
 
 from swarmd.backends.medium_wire import decode_bundle, encode_tx
 from swarmd.keys import new_key_entry
-from tests.test_e2e_daemon import ROOT, free_port
+from tests.test_e2e_daemon import ROOT, free_port, observer_session, shut_down
 
 SWARM = "auth"
 
@@ -94,12 +93,7 @@ def swarm(tmp_path: Path) -> Iterator[Swarm]:
     swarm_keys.write_text(new_key_entry(1))
     other_keys.write_text(new_key_entry(1))
     sw.spawn("router", "--listen", sw.endpoint)
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([sw.endpoint]))
-    cfg.insert_json5("connect/timeout_ms", "-1")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = sw.session = zenoh.open(cfg)
+    session = sw.session = observer_session(sw.endpoint)
     subs = [
         session.declare_subscriber(f"swarmd/{SWARM}/{what}", sw.on_sample)
         for what in ("*/range", "*/health", "world/medium/air")
@@ -111,12 +105,7 @@ def swarm(tmp_path: Path) -> Iterator[Swarm]:
     try:
         yield sw
     finally:
-        for sub in subs:
-            sub.undeclare()
-        for proc in sw.procs:
-            proc.kill()
-            proc.wait()
-        session.close()
+        shut_down(sw.procs, subs, session)
 
 
 def test_only_key_holders_range_and_replays_are_refused(swarm: Swarm) -> None:

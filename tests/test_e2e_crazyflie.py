@@ -9,7 +9,6 @@ driver. The test sees them only through the public zenoh API.
 from __future__ import annotations
 
 import signal
-import subprocess
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -18,7 +17,7 @@ import pytest
 
 pytest.importorskip("cflib")
 
-from tests.test_e2e_daemon import Swarm, all_pairs, free_port
+from tests.test_e2e_daemon import Swarm, all_pairs, free_port, observer_session, shut_down
 
 SWARM = "e2e"
 VIRTUAL = [1, 2, 3]
@@ -39,19 +38,10 @@ def mixed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Swarm]:
 
     One swarm for the module (start-up is most of the cost); the link-loss test runs last.
     """
-    import json
-
-    import zenoh
-
     port = free_port()
     sw = Swarm(f"tcp/127.0.0.1:{port}")
     sw.spawn("router", "router", "--listen", sw.endpoint)
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([sw.endpoint]))
-    cfg.insert_json5("connect/timeout_ms", "-1")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(cfg)
+    session = observer_session(sw.endpoint)
     subs = [
         session.declare_subscriber(f"swarmd/{SWARM}/{what}", sw.on_sample)
         for what in ("*/range", "*/neighbors", "*/health", "world/truth")
@@ -83,14 +73,7 @@ def mixed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Swarm]:
         ), sw.health.get(CRAZYFLIE)
         yield sw
     finally:
-        for sub in subs:
-            sub.undeclare()
-        for name in list(sw.procs):
-            proc = sw.procs.pop(name)
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait()
-        session.close()
+        shut_down(sw.procs.values(), subs, session)
 
 
 def test_crazyflie_node_ranges_with_virtual_nodes(mixed: Swarm) -> None:
@@ -159,8 +142,8 @@ mode = "onboard"
 onboard_peers = [1, 2, 3]
 """
 
-#: Each of node 4's estimates, median over the last WINDOW_S, must come within this, m
-#: (issue 6's acceptance for the virtual nodes' own estimates).
+#: Each of node 4's estimates, median over the last 4 s (test_e2e_estimation.WINDOW_S), must
+#: come within this, m (issue 6's acceptance for the virtual nodes' own estimates).
 ONBOARD_TOLERANCE_M = 0.3
 
 
@@ -172,12 +155,8 @@ def test_onboard_crazyflie_node_publishes_relpose_converging_to_truth(tmp_path: 
     block, and its relative EKFs must still find where nodes 1-3 are while the world
     flies the initialization manoeuvre.
     """
-    import json
-    import statistics
 
-    import zenoh
-
-    from tests.test_e2e_estimation import WINDOW_S, _Observer
+    from tests.test_e2e_estimation import _Observer, wait_for_convergence
 
     swarm = "e2e-cf-onboard"
     sw = Swarm(f"tcp/127.0.0.1:{free_port()}")
@@ -189,12 +168,7 @@ def test_onboard_crazyflie_node_publishes_relpose_converging_to_truth(tmp_path: 
     node.write_text(ONBOARD_NODE_TOML.format(swarm=swarm, endpoint=sw.endpoint,
                                              address=CRAZYFLIE, port=cf_port))  # fmt: skip
     sw.spawn("router", "router", "--listen", sw.endpoint)
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([sw.endpoint]))
-    cfg.insert_json5("connect/timeout_ms", "-1")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session: Any = zenoh.open(cfg)
+    session: Any = observer_session(sw.endpoint)
     subs = [session.declare_subscriber(f"swarmd/{swarm}/{leaf}", observer.on_sample)
             for leaf in ("*/relpose", "world/truth")]  # fmt: skip
     try:
@@ -207,29 +181,8 @@ def test_onboard_crazyflie_node_publishes_relpose_converging_to_truth(tmp_path: 
         sw.spawn(f"node{CRAZYFLIE}", "run", "--config", str(node))
         pairs = {(CRAZYFLIE, a) for a in VIRTUAL}
         # The virtual nodes converge in 20-40 s here (tests/test_e2e_estimation.py).
-        deadline = time.monotonic() + 55.0
-        medians: dict[tuple[int, int], float] = {}
-        while time.monotonic() < deadline:
-            time.sleep(1.0)
-            errors = observer.errors(since=time.time() - WINDOW_S)
-            medians = {p: statistics.median(e) for p, e in errors.items() if len(e) >= 10}
-            print({p: round(m, 2) for p, m in sorted(medians.items())})  # shown with -s
-            if set(medians) == pairs and max(medians.values()) <= ONBOARD_TOLERANCE_M:
-                break
-        assert set(medians) == pairs, f"estimates of {sorted(medians)} only"
-        assert max(medians.values()) <= ONBOARD_TOLERANCE_M, medians
+        wait_for_convergence(observer, pairs, ONBOARD_TOLERANCE_M, timeout_s=55.0)
         for name, proc in sw.procs.items():
             assert proc.poll() is None, f"{name} exited"
     finally:
-        for sub in subs:
-            sub.undeclare()
-        for name in list(sw.procs):
-            proc = sw.procs.pop(name)
-            if proc.poll() is None:
-                proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        session.close()
+        shut_down(sw.procs.values(), subs, session, graceful=True)

@@ -16,7 +16,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,44 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def observer_session(endpoint: str) -> zenoh.Session:
+    """A plain zenoh client of the router at ``endpoint``, as any dashboard would open one.
+
+    Plain zenoh on purpose (not swarmd's config helpers): these tests see the swarm only
+    through the public API. It waits for the router like every client does.
+    """
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    cfg.insert_json5("connect/timeout_ms", "-1")
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(cfg)
+
+
+def shut_down(
+    procs: Iterable[subprocess.Popen[bytes]], subs: Iterable[Any], session: Any, *,
+    graceful: bool = False,
+) -> None:  # fmt: skip
+    """End a test swarm: undeclare the observer's subscribers, stop every process, close.
+
+    ``graceful``: SIGTERM and 10 s to stop (so a process's own clean-up runs), then kill;
+    otherwise kill at once (the fastest; every process is throw-away).
+    """
+    for sub in subs:
+        sub.undeclare()
+    procs = list(procs)
+    for proc in reversed(procs):  # the last started first: nodes before their router
+        if proc.poll() is None:
+            proc.terminate() if graceful else proc.kill()
+    for proc in procs:
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    session.close()
 
 
 class Swarm:
@@ -113,12 +151,7 @@ def swarm() -> Iterator[Swarm]:
     port = free_port()
     sw = Swarm(f"tcp/127.0.0.1:{port}")
     sw.spawn("router", "router", "--listen", sw.endpoint)
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([sw.endpoint]))
-    cfg.insert_json5("connect/timeout_ms", "-1")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(cfg)
+    session = observer_session(sw.endpoint)
     subs = [
         session.declare_subscriber(f"swarmd/{SWARM}/{what}", sw.on_sample)
         for what in ("*/range", "*/neighbors", "*/health", "world/truth")
@@ -134,14 +167,7 @@ def swarm() -> Iterator[Swarm]:
         assert sw.wait(lambda: all(sw.alive.get(str(a)) for a in NODES), timeout=30), sw.alive
         yield sw
     finally:
-        for sub in subs:
-            sub.undeclare()
-        for name in list(sw.procs):
-            proc = sw.procs.pop(name)
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait()
-        session.close()
+        shut_down(sw.procs.values(), subs, session)
 
 
 def all_pairs(nodes: list[int]) -> set[tuple[int, int]]:

@@ -23,7 +23,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import zenoh
+
+from tests.test_e2e_daemon import observer_session, shut_down
 
 ROOT = Path(__file__).resolve().parents[1]
 SWARM = "e2e-est"
@@ -125,6 +126,27 @@ class _Observer:
         return out
 
 
+def wait_for_convergence(
+    observer: _Observer, pairs: set[tuple[int, int]], tolerance_m: float, *, timeout_s: float
+) -> dict[tuple[int, int], float]:
+    """Wait until every pair's median position error over WINDOW_S is within the tolerance.
+
+    Asserts it did within ``timeout_s``; returns the medians (printed each second: -s).
+    """
+    deadline = time.monotonic() + timeout_s
+    medians: dict[tuple[int, int], float] = {}
+    while time.monotonic() < deadline:
+        time.sleep(1.0)
+        errors = observer.errors(since=time.time() - WINDOW_S)
+        medians = {p: statistics.median(e) for p, e in errors.items() if len(e) >= 10}
+        print({p: round(m, 2) for p, m in sorted(medians.items())})
+        if set(medians) == pairs and max(medians.values()) <= tolerance_m:
+            break
+    assert set(medians) == pairs, f"estimates of {sorted(medians)} only"
+    assert max(medians.values()) <= tolerance_m, medians
+    return medians
+
+
 def test_published_relative_positions_converge_to_the_worlds_truth(tmp_path: Path) -> None:
     jsonschema = pytest.importorskip("jsonschema")
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -140,12 +162,7 @@ def test_published_relative_positions_converge_to_the_worlds_truth(tmp_path: Pat
     world.write_text(WORLD_TOML.format(swarm=SWARM, endpoint=endpoint))
     observer = _Observer()
     spawn("router", "--listen", endpoint)
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    cfg.insert_json5("connect/timeout_ms", "-1")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session: Any = zenoh.open(cfg)
+    session: Any = observer_session(endpoint)
     subs: list[Any] = [session.declare_subscriber(f"swarmd/{SWARM}/{leaf}", observer.on_sample)
             for leaf in ("*/relpose", "world/truth")]  # fmt: skip
     try:
@@ -156,31 +173,10 @@ def test_published_relative_positions_converge_to_the_worlds_truth(tmp_path: Pat
             spawn("run", "--config", str(node))
         pairs = {(a, b) for a in NODES for b in NODES if a != b}
         # Seed 001 reports 20 s to converge at 100 Hz; here 50 Hz, on a shared machine.
-        deadline = time.monotonic() + 75.0
-        medians: dict[tuple[int, int], float] = {}
-        while time.monotonic() < deadline:
-            time.sleep(1.0)
-            errors = observer.errors(since=time.time() - WINDOW_S)
-            medians = {p: statistics.median(e) for p, e in errors.items() if len(e) >= 10}
-            print({p: round(m, 2) for p, m in sorted(medians.items())})  # shown with -s
-            if set(medians) == pairs and max(medians.values()) <= TOLERANCE_M:
-                break
-        assert set(medians) == pairs, f"estimates of {sorted(medians)} only"
-        assert max(medians.values()) <= TOLERANCE_M, medians
+        wait_for_convergence(observer, pairs, TOLERANCE_M, timeout_s=75.0)
         schema = json.loads((ROOT / "docs" / "schemas" / "relpose.json").read_text())
         with observer.lock:
             for sample in observer.relpose[-20:]:
                 jsonschema.validate(sample, schema)
     finally:
-        for sub in subs:
-            sub.undeclare()
-        for proc in reversed(procs):
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        session.close()
+        shut_down(procs, subs, session, graceful=True)

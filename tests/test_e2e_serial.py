@@ -8,16 +8,14 @@ public zenoh API, as in ``test_e2e_daemon``.
 
 from __future__ import annotations
 
-import json
 import signal
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import zenoh
 
-from tests.test_e2e_daemon import Swarm, all_pairs, free_port
+from tests.test_e2e_daemon import Swarm, all_pairs, free_port, observer_session, shut_down
 
 SWARM = "e2e-serial"
 VIRTUAL = [1, 2]
@@ -64,12 +62,7 @@ def swarm(tmp_path: Path) -> Iterator[SerialSwarm]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sw = SerialSwarm(endpoint, tmp_path / "dw3000")
     sw.spawn("router", "router", "--listen", endpoint)
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    cfg.insert_json5("connect/timeout_ms", "-1")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(cfg)
+    session = observer_session(endpoint)
     subs = [
         session.declare_subscriber(f"swarmd/{SWARM}/{what}", sw.on_sample)
         for what in ("*/range", "*/health", "world/truth")
@@ -103,14 +96,7 @@ def swarm(tmp_path: Path) -> Iterator[SerialSwarm]:
         assert sw.wait(lambda: all(sw.alive.get(str(a)) for a in NODES), timeout=30), sw.alive
         yield sw
     finally:
-        for sub in subs:
-            sub.undeclare()
-        for name in list(sw.procs):
-            proc = sw.procs.pop(name)
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait()
-        session.close()
+        shut_down(sw.procs.values(), subs, session)
 
 
 def test_a_serial_node_ranges_with_virtual_nodes_and_survives_its_module_going_away(

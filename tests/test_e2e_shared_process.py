@@ -16,9 +16,16 @@ import time
 from collections.abc import Iterator
 
 import pytest
-import zenoh
 
-from tests.test_e2e_daemon import ROOT, SWARM, Swarm, all_pairs, free_port
+from tests.test_e2e_daemon import (
+    ROOT,
+    SWARM,
+    Swarm,
+    all_pairs,
+    free_port,
+    observer_session,
+    shut_down,
+)  # fmt: skip
 
 NODES = [1, 2, 3, 4]
 SHARED = [1, 2, 3]
@@ -28,12 +35,7 @@ SHARED = [1, 2, 3]
 def shared() -> Iterator[Swarm]:
     sw = Swarm(f"tcp/127.0.0.1:{free_port()}")
     sw.spawn("router", "router", "--listen", sw.endpoint)
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([sw.endpoint]))
-    cfg.insert_json5("connect/timeout_ms", "-1")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(cfg)
+    session = observer_session(sw.endpoint)
     subs = [
         session.declare_subscriber(f"swarmd/{SWARM}/{what}", sw.on_sample)
         for what in ("*/range", "world/truth")
@@ -52,14 +54,7 @@ def shared() -> Iterator[Swarm]:
         assert sw.wait(lambda: all(sw.alive.get(str(a)) for a in NODES), timeout=30), sw.alive
         yield sw
     finally:
-        for sub in subs:
-            sub.undeclare()
-        for name in list(sw.procs):
-            proc = sw.procs.pop(name)
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait()
-        session.close()
+        shut_down(sw.procs.values(), subs, session)
 
 
 def test_nodes_sharing_a_process_range_like_separate_ones(shared: Swarm) -> None:

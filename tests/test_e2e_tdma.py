@@ -17,11 +17,10 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-import zenoh
 
 from swarmd.api import TdmaPayload
 from swarmd.sim.tdma_check import check_schedule
-from tests.test_e2e_daemon import ROOT, free_port
+from tests.test_e2e_daemon import ROOT, free_port, observer_session, shut_down
 
 SWARM = "tdma"
 NODES = list(range(1, 9))
@@ -91,12 +90,7 @@ def wait(what: Any, timeout: float) -> bool:
 def swarm() -> Iterator[Swarm]:
     sw = Swarm()
     sw.spawn("router", "--listen", sw.endpoint)
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([sw.endpoint]))
-    cfg.insert_json5("connect/timeout_ms", "-1")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = sw.session = zenoh.open(cfg)
+    session = sw.session = observer_session(sw.endpoint)
     subs = [
         session.declare_subscriber(f"swarmd/{SWARM}/{what}", sw.on_sample)
         for what in ("*/tdma", "*/range", "world/truth")
@@ -110,12 +104,7 @@ def swarm() -> Iterator[Swarm]:
     try:
         yield sw
     finally:
-        for sub in subs:
-            sub.undeclare()
-        for proc in sw.procs:
-            proc.kill()
-            proc.wait()
-        session.close()
+        shut_down(sw.procs, subs, session)
 
 
 def test_eight_nodes_converge_to_a_conflict_free_schedule_and_range_in_it(swarm: Swarm) -> None:
