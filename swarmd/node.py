@@ -260,6 +260,13 @@ class Node:
         #: exactly TDMA slots are met, whatever the loop's jitter.
         self.delayed_tx_at_time = 0
         self.delayed_tx_moved = 0
+        #: TDMA over a backend that offers soft delayed TX (the zenoh medium): hand slots
+        #: over soft (sent at once if late) until one went on air at its time, and again
+        #: after a "late" refusal; hard otherwise. A hard TX that comes too late is refused,
+        #: never sent into another node's slot, but a radio clock estimated from stamps
+        #: (the zenoh backend's) can start or fall more than the lead behind, and only a
+        #: frame on air brings it a fresh stamp.
+        self._tdma_soft = True
         self.tx_failed: dict[str, int] = {}
         self._lag_max = 0.0
         self._started_mono = 0.0
@@ -479,6 +486,7 @@ class Node:
                     off = _signed_ticks(event.tx_ts - at_ts)
                     if abs(off) <= _AT_TIME_TICKS:
                         self.delayed_tx_at_time += 1
+                        self._tdma_soft = False
                     else:
                         self.delayed_tx_moved += 1
                     if off > _LATE_TICKS:
@@ -486,6 +494,8 @@ class Node:
                 self.core.tx_done(seq, event.tx_ts, now)
             else:
                 self.tx_failed[event.status] = self.tx_failed.get(event.status, 0) + 1
+                if event.status == "late":
+                    self._tdma_soft = True
         # StateChanged: the backend keeps its own health; nothing to do for the core.
 
     def _tx_due(self) -> float:
@@ -522,9 +532,9 @@ class Node:
             self._next_seq = msg.seq + 1
             frame = seal(wire.encode(msg), self._keyring, self._wall())
         at_ts = self.tdma.at_ts(tx)
-        if takes_soft_delayed_tx(self.backend):
+        if self._tdma_soft and takes_soft_delayed_tx(self.backend):
             handle = self.backend.transmit(frame, at_ts, soft=True)  # type: ignore[call-arg]
-        else:
+        else:  # hard: too late for its slot, it is refused ("late" in tx_failed)
             handle = self.backend.transmit(frame, at_ts)
         self._pending_tx[handle] = (msg.seq, at_ts)
         self.frames_sent += 1

@@ -5,7 +5,9 @@ seconds), not the event loop's: the slots are then instants of the radio's clock
 met by the radio's delayed TX (``backend.transmit(frame, at_ts)``), and the RX
 timestamps the core synchronises on are in the same clock. The loop only has to
 hand each frame over a lead ahead of its slot, so slot accuracy does not depend
-on the loop's jitter; a late loop costs a frame (counted), never a shifted slot.
+on the loop's jitter; a late loop costs a frame (refused "late", counted), never a
+shifted slot (over the zenoh medium the frame after a refusal goes soft, so that
+the backend's stamp-based clock estimate gets a fresh stamp: see ``Node``).
 
 A frame start is run a lead early (the core is told it is the frame start), so
 that the first slots of the frame can be prepared ahead like every other.

@@ -40,14 +40,15 @@ class Swarm:
         self.session: Any = None
 
     def delayed_tx(self) -> dict[str, int]:
-        """Every node's delayed-TX counters (status queryable), summed."""
-        total = {"at_time": 0, "moved": 0}
+        """Every node's delayed-TX counters and late refusals (status queryable), summed."""
+        total = {"at_time": 0, "moved": 0, "late": 0}
         for addr in NODES:
             replies = list(self.session.get(f"swarmd/{SWARM}/{addr}/status", timeout=5.0))
             assert replies and replies[0].ok, addr
-            counters = json.loads(replies[0].ok.payload.to_bytes())["counters"]["delayed_tx"]
-            for k in total:
-                total[k] += counters[k]
+            counters = json.loads(replies[0].ok.payload.to_bytes())["counters"]
+            total["at_time"] += counters["delayed_tx"]["at_time"]
+            total["moved"] += counters["delayed_tx"]["moved"]
+            total["late"] += counters["tx_failed"].get("late", 0)
         return total
 
     def spawn(self, *args: str, env: dict[str, str] | None = None) -> None:
@@ -142,9 +143,10 @@ def test_eight_nodes_converge_to_a_conflict_free_schedule_and_range_in_it(swarm:
     for addr, cells in rows.items():
         assert [s + 1 for s, c in enumerate(cells) if c == "#"] == schedule[addr], shown
     # Slots are met by the radio's delayed TX: on air at the radio time asked for (to the
-    # DW3000's 8 ns), not when the event loop happened to run.
+    # DW3000's 8 ns). A frame the loop handed over too late is refused, and only the one
+    # after such a refusal may be moved (soft, so the radio clock estimate recovers).
     after = swarm.delayed_tx()
-    at_time = after["at_time"] - before["at_time"]
-    moved = after["moved"] - before["moved"]
+    at_time, moved, late = (after[k] - before[k] for k in ("at_time", "moved", "late"))
     assert at_time > 8 * 2 * 3  # every node, both cycles, several frames
-    assert moved <= 0.05 * (at_time + moved), (at_time, moved)
+    assert late <= 0.05 * (at_time + late), (at_time, moved, late)
+    assert moved <= late + 1, (at_time, moved, late)  # + 1: a refusal just before the window
