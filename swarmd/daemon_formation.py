@@ -35,6 +35,7 @@ from typing import Any, Final
 from swarmd.bench_daemon import SwarmProcesses, open_client_session
 
 __all__ = [
+    "ESTIMATING_NODE_TOML",
     "INIT_S",
     "LEADER",
     "PLACES",
@@ -74,9 +75,9 @@ formation_leader = {leader}
 {places}
 """
 
-#: The nodes range every 15-25 ms (as tests/test_e2e_estimation.py) and publish relpose at
-#: the default 10 Hz.
-_NODE_TOML: Final = """
+#: A virtual node that estimates: it ranges every 15-25 ms and publishes relpose at the
+#: default 10 Hz (also what tests/test_e2e_estimation.py runs).
+ESTIMATING_NODE_TOML: Final = """
 swarm = "{swarm}"
 [node]
 address = {address}
@@ -227,7 +228,8 @@ def formation_swarm(
         procs.spawn("world", "world", "--config", str(world))
         for addr in (LEADER, *PLACES):
             node = directory / f"node{addr}.toml"
-            node.write_text(_NODE_TOML.format(swarm=swarm, endpoint=endpoint, address=addr))
+            text = ESTIMATING_NODE_TOML.format(swarm=swarm, endpoint=endpoint, address=addr)
+            node.write_text(text)
             procs.spawn(f"node{addr}", "run", "--config", str(node))
         running = FormationSwarm(procs, session, recorder, swarm, math.nan)
         deadline = time.monotonic() + 20.0

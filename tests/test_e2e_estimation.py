@@ -24,6 +24,7 @@ from typing import Any
 
 import pytest
 
+from swarmd.daemon_formation import ESTIMATING_NODE_TOML
 from tests.test_e2e_daemon import observer_session, shut_down
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,18 +51,7 @@ init_s = 600.0
 init_v_max_m_s = 1.5
 """
 
-NODE_TOML = """
-swarm = "{swarm}"
-[node]
-address = {address}
-[zenoh]
-connect = ["{endpoint}"]
-[schedule]
-min_ms = 15.0
-max_ms = 25.0
-[estimation]
-enabled = true
-"""
+NODE_TOML = ESTIMATING_NODE_TOML
 
 
 def _free_port() -> int:
