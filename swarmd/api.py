@@ -71,8 +71,7 @@ class RangePayload(_NodePayload):
         ge=1,
     )
     tof_ticks: int | None = _f(
-        "time of flight, DW3000 ticks of 15.65 ps, after antenna-delay correction "
-        "(null: onboard)"
+        "time of flight, DW3000 ticks of 15.65 ps, after antenna-delay correction (null: onboard)"
     )
 
 

@@ -228,9 +228,7 @@ def open_client_session(endpoint: str) -> Any:
     return zenoh.open(zenoh_config(ZenohSection(connect=[endpoint])))
 
 
-def node_counters(
-    session: Any, swarm: str, nodes: int, timeout: float = 10.0
-) -> dict[int, Any]:
+def node_counters(session: Any, swarm: str, nodes: int, timeout: float = 10.0) -> dict[int, Any]:
     """The counters of every node that answers ``swarmd/<swarm>/*/status``, by address."""
     import zenoh
 

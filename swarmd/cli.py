@@ -862,7 +862,7 @@ def build_parser() -> argparse.ArgumentParser:
         "dw3000",
         help="a DW3000 module on a pseudo-terminal (docs/serial-protocol.md)",
         description="Open a pseudo-terminal and speak the module side of the serial protocol "
-        "on it; a node with backend = \"serial\" and port = the printed path (or --link) "
+        'on it; a node with backend = "serial" and port = the printed path (or --link) '
         "uses it as its radio. The radio is a virtual node in the world (its address is the "
         "CONFIG's short address, or --address). Runs until SIGTERM/SIGINT.",
     )
@@ -899,7 +899,7 @@ def build_parser() -> argparse.ArgumentParser:
         "app channel (frames mode), odometry log variables from the world's truth, and with "
         "--onboard the reference firmware's own ranging with Ranging.distTo<peer> variables "
         "and the neighbours' states as neighbor.vx/vy/gz/h<peer>. "
-        "A node with backend = \"crazyflie\" and uri = \"udp://127.0.0.1:PORT\" uses it. "
+        'A node with backend = "crazyflie" and uri = "udp://127.0.0.1:PORT" uses it. '
         "The radio is virtual node --address in the world. SIGUSR1 makes it go silent for "
         "--silence seconds (link loss). Runs until SIGTERM/SIGINT.",
     )

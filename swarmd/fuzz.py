@@ -214,8 +214,9 @@ def _serial_seeds() -> list[bytes]:
     msgs: list[serial_proto.Message] = [
         serial_proto.Tx(handle=1, frame=b"\x01" * 20),
         serial_proto.Rx(rx_ts=12345, frame=b"\x02" * 30),
-        serial_proto.Heartbeat(flags=0, uptime_ms=10, sys_time=5, link_sent=1,
-                               link_received=1, link_errors=0),
+        serial_proto.Heartbeat(
+            flags=0, uptime_ms=10, sys_time=5, link_sent=1, link_received=1, link_errors=0
+        ),
     ]
     return [b"".join(serial_proto.encode(m, seq=i) for i, m in enumerate(msgs))]
 

@@ -82,8 +82,10 @@ def load_keyring(path: Path, swarm: str) -> Keyring:
 def new_key_entry(key_id: int, not_before: float | None = None, days: float | None = None) -> str:
     """A ``[[key]]`` table with a fresh 256-bit secret (``swarmd keygen``)."""
     lines = ["[[key]]", f"id = {key_id}", f'secret = "{secrets.token_hex(32)}"']
-    start = dt.datetime.now(dt.UTC) if not_before is None else dt.datetime.fromtimestamp(
-        not_before, dt.UTC
+    start = (
+        dt.datetime.now(dt.UTC)
+        if not_before is None
+        else dt.datetime.fromtimestamp(not_before, dt.UTC)
     )
     if not_before is not None or days is not None:
         lines.append(f"not_before = {start.replace(microsecond=0).isoformat()}")

@@ -292,9 +292,7 @@ class Node:
         self._sensors = sensor_events(backend)
         self.estimation: NodeEstimation | None = None
         if self._sensors is not None or config.estimation.enabled:
-            self.estimation = NodeEstimation(
-                config.estimation, self.address, wall_clock=wall_clock
-            )
+            self.estimation = NodeEstimation(config.estimation, self.address, wall_clock=wall_clock)
         #: The radio ranges by itself (a Crazyflie in onboard mode): our core never transmits.
         self._onboard = ranges_onboard(backend)
         #: mac = "tdma": the slots of the TDMA core, in the radio's clock (swarmd.node_tdma).

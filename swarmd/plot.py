@@ -201,7 +201,7 @@ def plot_distances(rec: Recording, path: Path) -> Path:
         ax.set_title(f"{a} – {b}{mae}", fontsize=9)
         ax.tick_params(labelsize=7)
         ax.legend(fontsize=6, loc="upper right")
-    for ax in list(axes.flat)[len(pairs):]:
+    for ax in list(axes.flat)[len(pairs) :]:
         ax.axis("off")
     fig.supxlabel("time since the recording's start (s)")
     fig.supylabel("distance (m)")

@@ -605,9 +605,7 @@ def iter_mcap(path: str | os.PathLike[str]) -> Iterator[tuple[str, str, bytes]]:
             raise TraceError(0, "not an MCAP file", unit="file")
         stream.seek(0)
         try:
-            for schema, channel, message in make_reader(stream).iter_messages(
-                log_time_order=False
-            ):
+            for schema, channel, message in make_reader(stream).iter_messages(log_time_order=False):
                 yield "" if schema is None else schema.name, channel.topic, message.data
         except (McapError, struct.error, EOFError, OSError) as exc:
             raise TraceError(0, f"not a complete MCAP file: {exc}", unit="file") from exc

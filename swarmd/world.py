@@ -742,7 +742,6 @@ class World:
             return
         self._counters["truth_published"] += 1
 
-
     async def _odometry_loop(self, drones: DroneSwarm) -> None:
         """Publish each drone's mean odometry since the last bundle, at ``odometry_hz``."""
         loop = asyncio.get_running_loop()

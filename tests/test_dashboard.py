@@ -118,9 +118,7 @@ def latest(page: Any) -> tuple[float, float, float]:
     return float(label.get_attribute("data-t")), float(match[1]), float(match[2])
 
 
-def test_a_browser_shows_every_node_and_live_distances(
-    dashboard: str, tmp_path: Path
-) -> None:
+def test_a_browser_shows_every_node_and_live_distances(dashboard: str, tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:

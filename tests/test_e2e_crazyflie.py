@@ -102,9 +102,9 @@ def test_crazyflie_link_loss_and_return(mixed: Swarm) -> None:
         lambda: mixed.health.get(CRAZYFLIE, {}).get("backend", {}).get("state") == "down", 5.0
     )
     assert mixed.procs[f"node{CRAZYFLIE}"].poll() is None  # the node stays up
-    assert mixed.wait(
-        lambda: mixed.health[CRAZYFLIE]["backend"]["state"] == "up", 10.0
-    ), mixed.health[CRAZYFLIE]
+    assert mixed.wait(lambda: mixed.health[CRAZYFLIE]["backend"]["state"] == "up", 10.0), (
+        mixed.health[CRAZYFLIE]
+    )
     back = time.monotonic()
     expected = {(CRAZYFLIE, a) for a in VIRTUAL} | {(a, CRAZYFLIE) for a in VIRTUAL}
     assert mixed.wait(lambda: expected <= mixed.ranged_pairs(back), 5.0)

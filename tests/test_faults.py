@@ -69,9 +69,9 @@ def test_router_restart_nodes_reconnect_within_3s(swarm: Swarm) -> None:
     time.sleep(1.0)
     swarm.spawn("router", "router", "--listen", swarm.endpoint)
     up = _endpoint_up(swarm.endpoint, 10.0)
-    assert swarm.wait(lambda: all_pairs(NODES) <= swarm.ranged_pairs(up), 3.0), (
-        all_pairs(NODES) - swarm.ranged_pairs(up)
-    )
+    assert swarm.wait(lambda: all_pairs(NODES) <= swarm.ranged_pairs(up), 3.0), all_pairs(
+        NODES
+    ) - swarm.ranged_pairs(up)
     for name in [f"node{a}" for a in NODES] + ["world"]:
         assert swarm.procs[name].poll() is None, f"{name} exited"
 

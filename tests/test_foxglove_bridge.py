@@ -98,8 +98,17 @@ def test_the_scene_draws_every_node_and_each_estimate_from_its_observer() -> Non
 def test_estimates_are_turned_by_the_observers_true_heading() -> None:
     """Node 1 faces +y (yaw pi/2): its estimate 'peer 2 is 3 m ahead' is world +y."""
     state = LiveState("s")
-    state.apply(sample("swarmd/s/world/truth", {"node": "world", "t": T, "positions": {
-        "1": [1.0, 2.0, 0.5], "2": [1.0, 5.0, 0.5]}, "yaws": {"1": math.pi / 2, "2": 0.0}}))
+    state.apply(
+        sample(
+            "swarmd/s/world/truth",
+            {
+                "node": "world",
+                "t": T,
+                "positions": {"1": [1.0, 2.0, 0.5], "2": [1.0, 5.0, 0.5]},
+                "yaws": {"1": math.pi / 2, "2": 0.0},
+            },
+        )
+    )
     state.apply(sample("swarmd/s/1/relpose", {"node": 1, "t": T, "peers": [
         {"peer": 2, "x": 3.0, "y": 0.0, "z": 0.0, "yaw": -math.pi / 2,
          "cov": [0.1, 0, 0, 0.1, 0, 0.1], "updated": T}]}))  # fmt: skip

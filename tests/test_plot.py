@@ -114,7 +114,8 @@ def test_swarmd_plot_writes_the_figures(tmp_path: Path, capsys: pytest.CaptureFi
     for p in written:
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in plot_recording(without, tmp_path / "b")] == [
-        "distances.png", "rates.png"
+        "distances.png",
+        "rates.png",
     ]
 
 

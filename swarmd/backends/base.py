@@ -167,8 +167,8 @@ class BackendHealth:
     reconnects: int = 0
     detail: str = ""
 
-    def drop(self, reason: str) -> None:
-        self.dropped[reason] = self.dropped.get(reason, 0) + 1
+    def drop(self, reason: str, count: int = 1) -> None:
+        self.dropped[reason] = self.dropped.get(reason, 0) + count
 
     def to_json(self) -> dict[str, Any]:
         return {

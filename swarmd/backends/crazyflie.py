@@ -431,9 +431,7 @@ class CrazyflieBackend:
         #: (radio clock, monotonic time it was read) of the freshest stamp.
         self._clock: tuple[int, float] | None = None
         self._odometry: Odometry | None = None
-        self._distances = OnboardDistances(
-            self.config.onboard_peers, self.config.onboard_variable
-        )
+        self._distances = OnboardDistances(self.config.onboard_peers, self.config.onboard_variable)
         self._states = NeighborStates(self.config.onboard_peers, self.config.onboard_state_variable)
         self._heartbeat_seq = 0
         self._toc_cache = _MemoryTocCache()

@@ -88,7 +88,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Collection, Iterable, Iterator
 from operator import lt
 from typing import Final, NamedTuple
 
@@ -453,21 +453,34 @@ def scan_bundle(data: bytes | bytearray | memoryview, addr: int) -> Iterator[Air
     message raises :class:`MediumDecodeError` after the good ones before it were
     yielded.
     """
+    for _, record in scan_bundle_for(data, (addr,)):
+        yield record
+
+
+def scan_bundle_for(
+    data: bytes | bytearray | memoryview, addrs: Collection[int]
+) -> Iterator[tuple[int, AirRecord]]:
+    """:func:`scan_bundle` for several nodes at once: ``(addr, record)`` in bundle order.
+
+    One pass for the nodes one process hosts; the records of one message share
+    its frame (one ``bytes`` object), and a malformed message raises
+    :class:`MediumDecodeError` after every good record before it.
+    """
     data = _as_bytes(data)
     unpack_delivery = _DELIVERY.unpack_from
     off = 0
     while True:
-        src, code, handle, tx_ts, age, frame_end, addrs, end = _air_at(data, off)
-        if src == addr:
-            yield AirRecord(src, handle, STATUSES[code], tx_ts, age,
-                            data[off + AIR_HEADER_SIZE : frame_end], None)  # fmt: skip
-        else:
-            i = addrs.find(addr)
+        src, code, handle, tx_ts, age, frame_end, addrs_of, end = _air_at(data, off)
+        frame = data[off + AIR_HEADER_SIZE : frame_end]
+        for addr in addrs:
+            if src == addr:
+                yield addr, AirRecord(src, handle, STATUSES[code], tx_ts, age, frame, None)
+                continue
+            i = addrs_of.find(addr)
             if i >= 0:
                 a, rlo, rhi, rx, fp = unpack_delivery(data, frame_end + i * DELIVERY_SIZE)
-                yield AirRecord(src, handle, "ok", tx_ts, age,
-                                data[off + AIR_HEADER_SIZE : frame_end],
-                                Delivery(a, rlo | rhi << 32, _dbm(rx), _dbm(fp)))  # fmt: skip
+                yield addr, AirRecord(src, handle, "ok", tx_ts, age, frame,
+                                      Delivery(a, rlo | rhi << 32, _dbm(rx), _dbm(fp)))  # fmt: skip
         off = end
         if off == len(data):
             return

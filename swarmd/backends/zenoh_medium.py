@@ -33,7 +33,9 @@ the first stamp arrives (send one immediate frame first).
 Zenoh callbacks only copy the sample, stamp its arrival and append it to an
 inbox; the first sample of a burst also schedules one drain of the inbox on the
 loop (``call_soon_threadsafe``), so a busy loop wakes once per burst, not once
-per sample. Everything else runs on the loop thread. Each :class:`RxFrame`
+per sample. Everything else runs on the loop thread. The backends of one
+session (nodes hosted in one process) share one air subscription and one pass
+over each bundle (:class:`_AirTap`). Each :class:`RxFrame`
 carries its bundle's arrival time, so the runtime can measure RX-to-publish from
 the moment the frame reached the host. Malformed medium messages are counted in
 ``health.dropped`` ("malformed:<reason>") and never raise; an inbox that
@@ -48,7 +50,7 @@ import contextlib
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import Any, Final
+from typing import Any, ClassVar, Final
 
 import zenoh
 
@@ -65,10 +67,11 @@ from swarmd.backends.base import (
     TxDone,
 )
 from swarmd.backends.medium_wire import (
+    AirRecord,
     MediumDecodeError,
     encode_tx,
     find_odometry,
-    scan_bundle,
+    scan_bundle_for,
 )
 from swarmd.sim.clock import TICKS_PER_S
 
@@ -187,6 +190,90 @@ class _ClockEstimate:
         return (best + lead) & _TS_MASK
 
 
+class _AirTap:
+    """The air subscription of one zenoh session, shared by the backends on it.
+
+    The nodes one process hosts (``swarmd run --address 1-5``) all need every air
+    bundle. Subscribed one by one, zenoh would run one callback per node and
+    bundle on its receiving thread, each taking the GIL from the loop thread, and
+    the nodes would handle each bundle in the same order, the last one always
+    waiting for all the others. So a session has one subscription, one inbox and
+    one drain per burst, each bundle is scanned once for every hosted address
+    (:func:`scan_bundle_for`), and the nodes take turns at handling a bundle first.
+    """
+
+    _by_session: ClassVar[dict[int, _AirTap]] = {}
+
+    def __init__(self, session: Any, key: str, loop: asyncio.AbstractEventLoop, limit: int):
+        self._session_id = id(session)
+        self._backends: list[ZenohMediumBackend] = []
+        #: Bundles from zenoh's thread with their arrival times (monotonic), not yet drained.
+        self._inbox: deque[tuple[bytes, float]] = deque(maxlen=limit)
+        #: A drain is scheduled (set by zenoh's thread, cleared by the loop).
+        self._drain_scheduled = False
+        #: Bundles the full inbox pushed out (written by zenoh's thread only).
+        self._overflow = 0
+        self._turn = 0
+        call = loop.call_soon_threadsafe
+        clock = time.monotonic
+        inbox = self._inbox
+        drain = self._drain
+
+        def air_cb(sample: zenoh.Sample) -> None:
+            # Append first, then look at the flag (the loop clears it before draining),
+            # so a sample is never left behind.
+            if len(inbox) == limit:
+                self._overflow += 1
+            inbox.append((sample.payload.to_bytes(), clock()))
+            if not self._drain_scheduled:
+                self._drain_scheduled = True
+                with contextlib.suppress(RuntimeError):  # the loop is closed: nobody to wake
+                    call(drain)
+
+        self._subscriber = session.declare_subscriber(key, direct_callback(air_cb))
+
+    @classmethod
+    def join(cls, backend: ZenohMediumBackend, loop: asyncio.AbstractEventLoop) -> _AirTap:
+        """The tap of ``backend``'s session (declared by its first backend)."""
+        tap = cls._by_session.get(id(backend.session))
+        if tap is None:
+            tap = cls(backend.session, backend._air_key, loop, backend._max_queue)
+            cls._by_session[tap._session_id] = tap
+        tap._backends.append(backend)
+        return tap
+
+    def leave(self, backend: ZenohMediumBackend) -> Any:
+        """Forget ``backend``; the subscriber to undeclare when it was the last, else None."""
+        self._backends.remove(backend)
+        if self._backends:
+            return None
+        del self._by_session[self._session_id]
+        return self._subscriber
+
+    def _drain(self) -> None:
+        """Loop thread: every bundle that arrived since the last drain, in order."""
+        self._drain_scheduled = False
+        backends = self._backends
+        if self._overflow:
+            overflow, self._overflow = self._overflow, 0
+            for backend in backends:
+                backend.health.drop("queue-overflow", overflow)
+        inbox = self._inbox
+        while inbox and backends:
+            payload, arrival = inbox.popleft()
+            hosted = {b.address: b for b in backends}
+            records: dict[int, list[AirRecord]] = {addr: [] for addr in hosted}
+            error: MediumDecodeError | None = None
+            try:
+                for addr, record in scan_bundle_for(payload, hosted.keys()):
+                    records[addr].append(record)
+            except MediumDecodeError as exc:
+                error = exc
+            self._turn = (self._turn + 1) % len(backends)
+            for backend in backends[self._turn :] + backends[: self._turn]:
+                backend._on_air(records[backend.address], arrival, error)
+
+
 class ZenohMediumBackend:
     """A node's radio on the zenoh virtual medium (see the module docstring)."""
 
@@ -211,12 +298,7 @@ class ZenohMediumBackend:
         self._max_queue = int(opts["max_queue"])
         self._tx_key = world_key(swarm, f"medium/tx/{address}")
         self._air_key = world_key(swarm, "medium/air")
-        #: Air bundles from zenoh's thread, with their arrival times, not yet drained.
-        self._inbox: deque[tuple[bytes, float]] = deque(maxlen=self._max_queue)
-        #: A drain is scheduled (set by zenoh's thread, cleared by the loop).
-        self._drain_scheduled = False
-        #: Bundles the full inbox pushed out (written by zenoh's thread only).
-        self._inbox_overflow = 0
+        self._tap: _AirTap | None = None
         self._next_handle = 1
         #: Outstanding handles -> monotonic deadline for their TxDone.
         self._pending: dict[int, float] = {}
@@ -237,22 +319,8 @@ class ZenohMediumBackend:
         self._started = True
         loop = self._loop = asyncio.get_running_loop()
         call = loop.call_soon_threadsafe
-        drain = self._drain_inbox
         on_world = self._on_world
         clock = time.monotonic
-        inbox = self._inbox
-        limit = self._max_queue
-
-        def air_cb(sample: zenoh.Sample) -> None:
-            # Append first, then look at the flag (the loop clears it before draining),
-            # so a sample is never left behind.
-            if len(inbox) == limit:
-                self._inbox_overflow += 1
-            inbox.append((sample.payload.to_bytes(), clock()))
-            if not self._drain_scheduled:
-                self._drain_scheduled = True
-                with contextlib.suppress(RuntimeError):  # the loop is closed: nobody to wake
-                    call(drain)
 
         def world_cb(sample: zenoh.Sample) -> None:
             call(on_world, sample.kind == zenoh.SampleKind.PUT)
@@ -265,9 +333,9 @@ class ZenohMediumBackend:
 
         session = self.session
         self._pub = session.declare_publisher(self._tx_key, **medium_publisher_options())
+        self._tap = _AirTap.join(self, loop)
         self._entities = [
             self._pub,
-            session.declare_subscriber(self._air_key, direct_callback(air_cb)),
             session.declare_subscriber(
                 world_key(self.swarm, "medium/odometry"), direct_callback(odometry_cb)
             ),
@@ -285,6 +353,11 @@ class ZenohMediumBackend:
             self._sweep.cancel()
             self._sweep = None
         entities, self._entities = self._entities, []
+        if self._tap is not None:
+            subscriber = self._tap.leave(self)
+            self._tap = None
+            if subscriber is not None:
+                entities.append(subscriber)
         self._pub = None
         if entities:
             await asyncio.to_thread(_undeclare, entities)
@@ -371,46 +444,33 @@ class ZenohMediumBackend:
             for handle in pending:
                 self._fail(handle, "backend-down")
 
-    def _drain_inbox(self) -> None:
-        """Loop thread: every air bundle that arrived since the last drain, in order."""
-        self._drain_scheduled = False
-        inbox = self._inbox
-        if self._inbox_overflow:
-            overflow, self._inbox_overflow = self._inbox_overflow, 0
-            self.health.dropped["queue-overflow"] = (
-                self.health.dropped.get("queue-overflow", 0) + overflow
-            )
-        while inbox:
-            payload, arrival = inbox.popleft()
-            self._on_air(payload, arrival)
-
-    def _on_air(self, payload: bytes, arrival: float) -> None:
-        """One air bundle: our TxDones and RxFrames; the rest is not ours."""
+    def _on_air(
+        self, records: list[AirRecord], arrival: float, error: MediumDecodeError | None
+    ) -> None:
+        """Our records of one air bundle: TxDones and RxFrames; then its malformation, if any."""
         if self._closed:
             return
         health = self.health
-        address = self.address
         clock = self._clock
         latency = self._latency_s
-        try:
-            for rec in scan_bundle(payload, address):
-                on_air_at = arrival - rec.age_us * 1e-6 - latency
-                d = rec.delivery
-                if d is not None:
-                    health.rx_frames += 1
-                    clock.add(d.rx_ts, on_air_at)
-                    quality = LinkQuality(d.rx_power_dbm, d.fp_power_dbm)
-                    self._emit(RxFrame(rec.frame, d.rx_ts, quality, arrival))
-                elif self._pending.pop(rec.handle, None) is None:
-                    health.drop("unknown-handle")  # timed out, or another node with our address
-                elif rec.tx_ts is None:
-                    self._fail(rec.handle, rec.status)
-                else:
-                    health.tx_done += 1
-                    clock.add(rec.tx_ts, on_air_at)
-                    self._emit(TxDone(rec.handle, rec.tx_ts, "ok"))
-        except MediumDecodeError as exc:
-            health.drop(f"malformed:{exc.reason}")
+        for rec in records:
+            on_air_at = arrival - rec.age_us * 1e-6 - latency
+            d = rec.delivery
+            if d is not None:
+                health.rx_frames += 1
+                clock.add(d.rx_ts, on_air_at)
+                quality = LinkQuality(d.rx_power_dbm, d.fp_power_dbm)
+                self._emit(RxFrame(rec.frame, d.rx_ts, quality, arrival))
+            elif self._pending.pop(rec.handle, None) is None:
+                health.drop("unknown-handle")  # timed out, or another node with our address
+            elif rec.tx_ts is None:
+                self._fail(rec.handle, rec.status)
+            else:
+                health.tx_done += 1
+                clock.add(rec.tx_ts, on_air_at)
+                self._emit(TxDone(rec.handle, rec.tx_ts, "ok"))
+        if error is not None:
+            health.drop(f"malformed:{error.reason}")
 
     def _on_odometry(self, payload: bytes, arrival: float) -> None:
         """An odometry bundle: our drone's record, if any, as a sensor event."""

@@ -104,8 +104,8 @@ class VirtualSwarm:
     tokens: dict[int, Any] = field(default_factory=dict)
 
     def declare_token(self, addr: int) -> None:
-        self.tokens[addr] = self.sessions[addr].liveliness().declare_token(
-            key(self.config.swarm, addr, "alive")
+        self.tokens[addr] = (
+            self.sessions[addr].liveliness().declare_token(key(self.config.swarm, addr, "alive"))
         )
 
     def undeclare_token(self, addr: int) -> None:

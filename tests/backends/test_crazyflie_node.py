@@ -58,6 +58,7 @@ async def _run(node: Node, until: Any, timeout: float = 15.0) -> None:
 async def test_frames_mode_messages_carry_the_crazyflies_odometry() -> None:
     fake, radio, node, _ = await _node("frames")
     try:
+
         def shared() -> bool:
             states = [wire.decode(frame).state for frame, _ in radio.sent]
             return any(s is not None for s in states)
@@ -76,6 +77,7 @@ async def test_onboard_mode_publishes_the_firmwares_distances_and_never_transmit
     fake, _, node, session = await _node("onboard", onboard_peers=[2], onboard_period_ms=20)
     fake.distances_cm[2] = 345
     try:
+
         def published() -> bool:
             entity = session.entities.get("swarmd/demo/3/range")
             return entity is not None and len(entity.puts) > 0
@@ -103,6 +105,7 @@ async def test_onboard_mode_fuses_the_firmwares_distances_with_the_neighbours_st
 
     mover = asyncio.create_task(ranging())
     try:
+
         def fused() -> bool:
             entity = session.entities.get("swarmd/demo/3/relpose")
             return node.status().counters["estimation"]["fused"] >= 3 and entity is not None

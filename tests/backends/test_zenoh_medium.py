@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 from typing import Any
 
 import pytest
@@ -19,7 +18,7 @@ from swarmd.backends.base import (
     load_backend,
 )
 from swarmd.backends.medium_wire import encode_air, encode_tx
-from swarmd.backends.zenoh_medium import ZenohMediumBackend
+from swarmd.backends.zenoh_medium import ZenohMediumBackend, _AirTap
 from swarmd.config import WorldConfig, ZenohSection, zenoh_config
 from swarmd.mac import wire
 from swarmd.mac.dstwr import SPEED_OF_LIGHT, TS_MASK
@@ -107,7 +106,7 @@ async def test_down_timeout_overflow_and_close_with_a_fake_session() -> None:
     await b.close()
     await b.close()  # idempotent
     assert all(e.undeclared == 1 for e in session.entities)
-    b._on_air(b"late callback", time.monotonic())  # ignored
+    assert id(session) not in _AirTap._by_session  # the last backend of the session took it
     assert b.health.dropped == {"queue-overflow": 2}
 
 
