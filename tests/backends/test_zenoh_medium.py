@@ -26,7 +26,16 @@ from swarmd.mac.events import DistanceMeasured
 from swarmd.mac.ranging import SwarmRanging
 from swarmd.sim.clock import TICKS_PER_S
 from swarmd.world import World
-from tests.backends import VirtualSwarm, drain, free_port, next_event, virtual_swarm, wait_for
+from tests.backends import (
+    VirtualSwarm,
+    clients,
+    drain,
+    free_port,
+    next_event,
+    router,
+    virtual_swarm,
+    wait_for,
+)
 
 MS = TICKS_PER_S // 1000
 
@@ -395,3 +404,45 @@ async def test_peer_mode_without_a_router() -> None:
         for session in sessions:
             await asyncio.to_thread(session.close)
         await world.close()
+
+
+async def test_backends_of_one_session_share_one_air_subscription_and_take_turns() -> None:
+    """Nodes hosted in one process: one subscription, one scan, taking turns at going first."""
+    order: list[int] = []
+
+    class Recording(ZenohMediumBackend):
+        def _on_air(self, records: Any, arrival: float, error: Any) -> None:
+            order.append(self.address)
+            super()._on_air(records, arrival, error)
+
+    async with router() as endpoint, clients(endpoint, 2) as (host, world):
+        hosted = [Recording({}, swarm="t", address=a, session=host) for a in (1, 2, 3)]
+        for b in hosted:
+            await b.start()
+        tap = _AirTap._by_session[id(host)]
+        assert tap._backends == hosted
+        await asyncio.sleep(0.3)  # the subscription reaches the router
+
+        def put(payload: bytes) -> None:
+            world.put(world_key("t", "medium/air"), payload)
+
+        # 9's frame reached 1 and 3, 8's reached 2 only; then a bundle with a bad tail.
+        bundle = encode_air(9, 1, "ok", 5, b"from 9", [(1, 5, None, None), (3, 6, None, None)])
+        bundle += encode_air(8, 1, "ok", 7, b"from 8", [(2, 7, None, None)])
+        put(bundle)
+        put(encode_air(9, 2, "ok", 8, b"again", [(1, 8, None, None)]) + b"\x01")
+        await wait_for(lambda: len(order) == 6, what="two bundles for three nodes")
+        frames = {b.address: [e.data for e in drain(b) if isinstance(e, RxFrame)] for b in hosted}
+        assert frames == {1: [b"from 9", b"again"], 2: [b"from 8"], 3: [b"from 9"]}
+        # Every node of the session counts the malformed bundle once, after its good records.
+        assert all(b.health.dropped == {"malformed:truncated": 1} for b in hosted)
+        # The node that handles a bundle first changes from bundle to bundle.
+        assert order[0] != order[3] and sorted(order[:3]) == sorted(order[3:]) == [1, 2, 3]
+        # Leaving: the subscription stays while a node of the session is left.
+        await hosted[0].close()
+        put(encode_air(9, 3, "ok", 9, b"late", [(1, 9, None, None), (2, 9, None, None)]))
+        await wait_for(lambda: hosted[1].health.rx_frames == 2, what="a bundle after a close")
+        assert hosted[0].health.rx_frames == 2  # closed: nothing more
+        for b in hosted[1:]:
+            await b.close()
+        assert id(host) not in _AirTap._by_session
