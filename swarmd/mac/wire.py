@@ -26,6 +26,7 @@ own (:class:`PackedUnits`).
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from collections.abc import Iterator
@@ -402,8 +403,17 @@ def _decode_state(data: bytes, start: int, scale: float) -> SenderState:
 
 
 def decode(data: bytes | bytearray | memoryview) -> RangingMessage:
-    """Parse one native v1 message; raises :class:`DecodeError` (only) on any malformed input."""
-    data = _as_bytes(data)
+    """Parse one native v1 message; raises :class:`DecodeError` (only) on any malformed input.
+
+    Messages are immutable, so the last few decoded are kept: the nodes that one
+    process hosts receive the same frame (one ``bytes`` object), and a frame is
+    then decoded once for all of them.
+    """
+    return _decode(_as_bytes(data))
+
+
+@functools.lru_cache(maxsize=256)
+def _decode(data: bytes) -> RangingMessage:
     size = len(data)
     if size > MAX_FRAME:
         raise DecodeError("oversized", f"{size} bytes > {MAX_FRAME}")
