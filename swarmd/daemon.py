@@ -51,7 +51,7 @@ async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = 
     Each node keeps its own backend, liveliness token, queryable and state; a
     failure in one stops them all (the process is the unit systemd restarts).
     """
-    from swarmd.node import Node
+    from swarmd.node import Node, RangeOutbox
     from swarmd.sdnotify import Notifier
 
     if not configs:
@@ -63,6 +63,7 @@ async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = 
     session = await open_session(zenoh_config(configs[0].zenoh))
     try:
         nodes = []
+        outbox = RangeOutbox()  # the nodes' distances go out in one burst per loop turn
         for config in configs:
             factory = load_backend(config.node.backend)
             backend = factory(
@@ -71,7 +72,7 @@ async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = 
                 address=config.node.address,
                 session=session,
             )
-            nodes.append(Node(config, session=session, backend=backend))
+            nodes.append(Node(config, session=session, backend=backend, outbox=outbox))
         interval = notifier.watchdog_interval()
         if interval is not None:
             last = [0.0]

@@ -218,6 +218,32 @@ class _Publisher:
             pub.undeclare()
 
 
+class RangeOutbox:
+    """The ``range`` puts of every node of a process: one burst per turn of the loop.
+
+    A put that finds zenoh's transmit thread asleep pays for waking it (25-35 µs
+    here, against 3-5 µs for each further put of the same burst), and every burst
+    is a batch that the router and each subscriber wake up for. So the distances
+    that the nodes of a process compute in one turn of the event loop (one air
+    bundle, mostly) are put back to back at the start of the next turn, instead
+    of in one short burst per node (docs/benchmarks.md § Daemon).
+    """
+
+    def __init__(self) -> None:
+        self._due: list[Node] = []
+
+    def defer(self, node: Node, loop: asyncio.AbstractEventLoop) -> None:
+        """Put ``node``'s distances in the coming burst (once per node and burst)."""
+        if not self._due:
+            loop.call_soon(self._flush)
+        self._due.append(node)
+
+    def _flush(self) -> None:
+        due, self._due = self._due, []
+        for node in due:
+            node.put_ranges()
+
+
 class Node:
     """A running node. Create it, then ``await node.run(stop)``."""
 
@@ -229,6 +255,7 @@ class Node:
         backend: Backend,
         rng: random.Random | None = None,
         wall_clock: Callable[[], float] = time.time,
+        outbox: RangeOutbox | None = None,
     ) -> None:
         self.config = config
         self.address = config.node.address
@@ -274,6 +301,9 @@ class Node:
         self.rx_to_publish = LatencyHistogram()
         #: Distances computed but not yet put: (wall time, event, arrival of the frame or None).
         self._unpublished: list[tuple[float, DistanceMeasured, float | None]] = []
+        #: Where they wait for their put: shared by the nodes of one process (swarmd.daemon).
+        self._outbox = outbox or RangeOutbox()
+        self._in_outbox = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._publisher: _Publisher | None = None
         self._token: Any = None
@@ -323,6 +353,7 @@ class Node:
         try:
             await self._main(stop)
         finally:
+            self.put_ranges()  # now: an outbox burst would come after the undeclaration
             self._publish_periodic(loop.time())
             self._shutdown_declarations()
             await self.backend.close()
@@ -609,7 +640,15 @@ class Node:
                 estimation.ranging_event(event)
 
     def _publish_ranges(self) -> None:
-        """Put every distance not yet published, one ``range`` sample each."""
+        """Have the distances not yet published put in the outbox's coming burst."""
+        if self._unpublished and not self._in_outbox:
+            assert self._loop is not None
+            self._in_outbox = True
+            self._outbox.defer(self, self._loop)
+
+    def put_ranges(self) -> None:
+        """Put every distance not yet published, one ``range`` sample each (the outbox calls it)."""
+        self._in_outbox = False
         publisher = self._publisher
         pending, self._unpublished = self._unpublished, []
         if publisher is None:

@@ -7,7 +7,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import jsonschema
 import pytest
@@ -19,7 +19,7 @@ from swarmd.mac import wire
 from swarmd.mac.dstwr import SPEED_OF_LIGHT, TS_MASK
 from swarmd.mac.events import DistanceMeasured, RangingKind
 from swarmd.mac.ranging import SwarmRanging
-from swarmd.node import LatencyHistogram, Node, _Publisher, quantile_s
+from swarmd.node import LatencyHistogram, Node, RangeOutbox, _Publisher, quantile_s
 from swarmd.sim.clock import TICKS_PER_S
 
 SCHEMAS = Path(__file__).resolve().parent.parent / "docs" / "schemas"
@@ -190,6 +190,30 @@ async def test_frames_are_handed_over_a_lead_ahead_and_late_means_late_on_air() 
     assert moved >= 3 and node.late_on_air == moved
     assert node.status().counters["late_on_air"] == moved
     assert node.late_tx <= len(radio.handovers) // 2
+
+
+async def test_the_outbox_puts_the_distances_of_one_loop_turn_in_one_burst() -> None:
+    """Nodes of one process defer their range puts; they all go out at the next turn, in order."""
+    loop = asyncio.get_running_loop()
+    log: list[str] = []
+
+    class _Stub:
+        def __init__(self, name: str) -> None:
+            self.name = name
+
+        def put_ranges(self) -> None:
+            log.append(self.name)
+
+    outbox = RangeOutbox()
+    a, b = cast(Node, _Stub("a")), cast(Node, _Stub("b"))
+    outbox.defer(a, loop)
+    outbox.defer(b, loop)
+    assert log == []  # not during the turn that computed them
+    await asyncio.sleep(0)
+    assert log == ["a", "b"]
+    outbox.defer(b, loop)
+    await asyncio.sleep(0)
+    assert log == ["a", "b", "b"]  # a new turn, a new burst
 
 
 def test_range_json_is_the_models_json() -> None:
