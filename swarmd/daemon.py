@@ -63,7 +63,8 @@ async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = 
     session = await open_session(zenoh_config(configs[0].zenoh))
     try:
         nodes = []
-        outbox = RangeOutbox()  # the nodes' distances go out in one burst per loop turn
+        # Several nodes: their distances go out in one burst per loop turn.
+        outbox = RangeOutbox() if len(configs) > 1 else None
         for config in configs:
             factory = load_backend(config.node.backend)
             backend = factory(

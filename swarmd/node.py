@@ -301,8 +301,9 @@ class Node:
         self.rx_to_publish = LatencyHistogram()
         #: Distances computed but not yet put: (wall time, event, arrival of the frame or None).
         self._unpublished: list[tuple[float, DistanceMeasured, float | None]] = []
-        #: Where they wait for their put: shared by the nodes of one process (swarmd.daemon).
-        self._outbox = outbox or RangeOutbox()
+        #: Where they wait for their put when several nodes share the process (swarmd.daemon);
+        #: None: put at once (alone, a burst of its own is what a node gets anyway).
+        self._outbox = outbox
         self._in_outbox = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._publisher: _Publisher | None = None
@@ -640,8 +641,10 @@ class Node:
                 estimation.ranging_event(event)
 
     def _publish_ranges(self) -> None:
-        """Have the distances not yet published put in the outbox's coming burst."""
-        if self._unpublished and not self._in_outbox:
+        """Put the distances not yet published, or have them put in the outbox's coming burst."""
+        if self._outbox is None:
+            self.put_ranges()
+        elif self._unpublished and not self._in_outbox:
             assert self._loop is not None
             self._in_outbox = True
             self._outbox.defer(self, self._loop)
@@ -650,6 +653,8 @@ class Node:
         """Put every distance not yet published, one ``range`` sample each (the outbox calls it)."""
         self._in_outbox = False
         publisher = self._publisher
+        if not self._unpublished:
+            return
         pending, self._unpublished = self._unpublished, []
         if publisher is None:
             return

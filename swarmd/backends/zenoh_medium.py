@@ -259,13 +259,13 @@ class _AirTap:
             for backend in backends:
                 backend.health.drop("queue-overflow", overflow)
         inbox = self._inbox
+        addresses = [b.address for b in backends]
         while inbox and backends:
             payload, arrival = inbox.popleft()
-            hosted = {b.address: b for b in backends}
-            records: dict[int, list[AirRecord]] = {addr: [] for addr in hosted}
+            records: dict[int, list[AirRecord]] = {addr: [] for addr in addresses}
             error: MediumDecodeError | None = None
             try:
-                for addr, record in scan_bundle_for(payload, hosted.keys()):
+                for addr, record in scan_bundle_for(payload, addresses):
                     records[addr].append(record)
             except MediumDecodeError as exc:
                 error = exc
