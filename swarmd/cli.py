@@ -191,7 +191,7 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
 
     from swarmd.backends.base import load_backend
     from swarmd.config import NodeConfig
-    from swarmd.daemon import check_shared_process, run_nodes
+    from swarmd.daemon import check_shared_process, enter_realtime, run_nodes
 
     overrides = _zenoh_overrides(args)
     if args.swarm:
@@ -203,6 +203,8 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
         configs.append(_load_config(NodeConfig, args, overrides))
     try:
         check_shared_process(configs)
+        if args.realtime is not None:
+            enter_realtime(args.realtime)
         # A backend that can check its options does so now, before zenoh waits for a router.
         for config in configs:
             check = getattr(load_backend(config.node.backend), "check_config", None)
@@ -225,6 +227,13 @@ def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
     if args.nodes is not None:
         overrides["nodes"] = args.nodes
     config = _load_config(WorldConfig, args, overrides)
+    if args.realtime is not None:
+        from swarmd.daemon import enter_realtime
+
+        try:
+            enter_realtime(args.realtime)
+        except ValueError as exc:
+            raise InputError(str(exc)) from exc
     return asyncio.run(run_world(config))
 
 
@@ -601,6 +610,14 @@ def build_parser() -> argparse.ArgumentParser:
                 help="zenoh endpoint to listen on (repeatable)",
             )  # fmt: skip
 
+    def realtime_flag(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--realtime", type=int, default=None, metavar="PRIO",
+            help="run this process's threads in the SCHED_RR real-time class at PRIO "
+            "(1..99; needs root or CAP_SYS_NICE): keeps other processes from preempting "
+            "it on a shared host",
+        )  # fmt: skip
+
     p = sub.add_parser(
         "run",
         help="run one node (a robot's radio, ranging and published state)",
@@ -622,6 +639,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm", default=None, help="swarm name")
     zenoh_flags(p, listen=True)
     p.add_argument("--mode", choices=["client", "peer"], default=None, help="zenoh mode")
+    realtime_flag(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -635,6 +653,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm", default=None, help="swarm name")
     p.add_argument("--nodes", type=int, default=None, help="nodes placed by the mobility model")
     zenoh_flags(p)
+    realtime_flag(p)
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser(

@@ -11,11 +11,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+import threading
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 from swarmd.backends.base import load_backend
 from swarmd.config import NodeConfig, RouterConfig, zenoh_config
+
+_T = TypeVar("_T")
 
 
 def install_stop_handlers(stop: asyncio.Event) -> None:
@@ -26,10 +29,90 @@ def install_stop_handlers(stop: asyncio.Event) -> None:
             loop.add_signal_handler(sig, stop.set)
 
 
-async def open_session(config: Any) -> Any:
+def enter_realtime(priority: int) -> None:
+    """Put this process in the SCHED_RR real-time class at ``priority`` (1..99).
+
+    Call it before the zenoh session opens: the threads already running (a
+    numeric library's pool) are moved too, and those started afterwards (zenoh's,
+    asyncio's executor) inherit the class. On a host whose cores are
+    shared by many processes (a virtual swarm, a companion computer running
+    other work), it takes the scheduler's preemption out of the RX-to-publish
+    latency (docs/benchmarks.md § Daemon). Raises ValueError with the reason
+    when the system refuses (it needs root or CAP_SYS_NICE).
+    """
+    import os
+
+    if not 1 <= priority <= 99:
+        raise ValueError(f"--realtime: priority must be 1..99, got {priority}")
+    param = os.sched_param(priority)
+    try:
+        threads = [int(tid) for tid in os.listdir("/proc/self/task")]
+    except OSError:  # no procfs: this thread, and those it starts
+        threads = [0]
+    try:
+        for tid in threads:
+            with contextlib.suppress(ProcessLookupError):  # a thread that just ended
+                os.sched_setscheduler(tid, os.SCHED_RR, param)
+    except PermissionError as exc:
+        raise ValueError(
+            "--realtime: the system refused SCHED_RR (it needs root or CAP_SYS_NICE; "
+            "under systemd use CPUSchedulingPolicy=rr instead)"
+        ) from exc
+
+
+def in_daemon_thread(fn: Callable[..., _T], *args: Any) -> asyncio.Future[_T]:
+    """Run a blocking call (``zenoh.open`` may wait forever for a router) in a daemon thread.
+
+    Unlike ``asyncio.to_thread``, a call still blocked at exit does not hold up the
+    interpreter's shutdown (``asyncio.run`` joins the default executor's threads).
+    """
+    loop = asyncio.get_running_loop()
+    fut: asyncio.Future[_T] = loop.create_future()
+
+    def settle(ok: bool, value: Any) -> None:
+        if fut.cancelled():
+            if ok and hasattr(value, "close"):  # nobody will use the session: close it
+                threading.Thread(target=value.close, daemon=True).start()
+            return
+        if ok:
+            fut.set_result(value)
+        else:
+            fut.set_exception(value)
+
+    def run() -> None:
+        try:
+            result: Any = fn(*args)
+            ok = True
+        except BaseException as exc:  # handed to the awaiting task, re-raised there
+            result, ok = exc, False
+        with contextlib.suppress(RuntimeError):  # the loop is gone
+            loop.call_soon_threadsafe(settle, ok, result)
+
+    threading.Thread(target=run, name="swarmd-zenoh-open", daemon=True).start()
+    return fut
+
+
+async def open_session(config: Any, stop: asyncio.Event | None = None) -> Any:
+    """A zenoh session, opened off the loop; None if ``stop`` is set before it opens.
+
+    Opening waits for the configured routers, forever in client mode: a process
+    waiting for its router must still stop at SIGTERM (a session that opens later
+    is closed by its thread).
+    """
     import zenoh
 
-    return await asyncio.to_thread(zenoh.open, config)
+    opening: asyncio.Future[Any] = in_daemon_thread(zenoh.open, config)
+    if stop is None:
+        return await opening
+    stopping: asyncio.Future[Any] = asyncio.ensure_future(stop.wait())
+    try:
+        await asyncio.wait({opening, stopping}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        stopping.cancel()
+    if opening.done():
+        return opening.result()
+    opening.cancel()
+    return None
 
 
 async def close_session(session: Any) -> None:
@@ -60,7 +143,10 @@ async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = 
     stop = stop or asyncio.Event()
     install_stop_handlers(stop)
     notifier = Notifier()
-    session = await open_session(zenoh_config(configs[0].zenoh))
+    session = await open_session(zenoh_config(configs[0].zenoh), stop)
+    if session is None:  # stopped while waiting for a router
+        notifier.stopping()
+        return 0
     try:
         nodes = []
         # Several nodes: their distances go out in one burst per loop turn.
@@ -150,7 +236,10 @@ async def run_router(config: RouterConfig, stop: asyncio.Event | None = None) ->
     stop = stop or asyncio.Event()
     install_stop_handlers(stop)
     notifier = Notifier()
-    session = await open_session(zenoh_config(config.zenoh))
+    session = await open_session(zenoh_config(config.zenoh), stop)
+    if session is None:
+        notifier.stopping()
+        return 0
     try:
         notifier.ready("router listening on " + ", ".join(config.zenoh.listen))
         interval = notifier.watchdog_interval()

@@ -85,9 +85,7 @@ import logging
 import math
 import signal
 import struct
-import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from random import Random
 from typing import Any, Final, TypeVar
@@ -106,6 +104,7 @@ from swarmd.backends.medium_wire import (
 )
 from swarmd.backends.zenoh_medium import direct_callback, medium_publisher_options
 from swarmd.config import DronesSection, WorldConfig, zenoh_config
+from swarmd.daemon import in_daemon_thread
 from swarmd.mac.dstwr import SPEED_OF_LIGHT, TS_MASK
 from swarmd.sim.clock import NodeClock
 from swarmd.sim.drones import (
@@ -270,7 +269,7 @@ class World:
             raise RuntimeError("world already started")
         loop = self._loop = asyncio.get_running_loop()
         self._t0 = time.monotonic()
-        self._session = await _in_daemon_thread(zenoh.open, zenoh_config(self.config.zenoh))
+        self._session = await in_daemon_thread(zenoh.open, zenoh_config(self.config.zenoh))
         swarm = self.config.swarm
         call = loop.call_soon_threadsafe
         on_tx = self._on_tx_sample
@@ -836,38 +835,6 @@ def _undeclare_and_close(session: Any, entities: list[Any]) -> None:
             entity.undeclare()
     with contextlib.suppress(Exception):
         session.close()
-
-
-def _in_daemon_thread(fn: Callable[..., _T], *args: Any) -> asyncio.Future[_T]:
-    """Run a blocking call (``zenoh.open`` may wait forever for a router) in a daemon thread.
-
-    Unlike ``asyncio.to_thread``, a call still blocked at exit does not hold up the
-    interpreter's shutdown (``asyncio.run`` joins the default executor's threads).
-    """
-    loop = asyncio.get_running_loop()
-    fut: asyncio.Future[_T] = loop.create_future()
-
-    def settle(ok: bool, value: Any) -> None:
-        if fut.cancelled():
-            if ok and hasattr(value, "close"):  # nobody will use the session: close it
-                threading.Thread(target=value.close, daemon=True).start()
-            return
-        if ok:
-            fut.set_result(value)
-        else:
-            fut.set_exception(value)
-
-    def run() -> None:
-        try:
-            result: Any = fn(*args)
-            ok = True
-        except BaseException as exc:  # handed to the awaiting task, re-raised there
-            result, ok = exc, False
-        with contextlib.suppress(RuntimeError):  # the loop is gone
-            loop.call_soon_threadsafe(settle, ok, result)
-
-    threading.Thread(target=run, name="swarmd-zenoh-open", daemon=True).start()
-    return fut
 
 
 async def run_world(config: WorldConfig, *, stop: asyncio.Event | None = None) -> int:
