@@ -25,8 +25,10 @@ for ``settle_s``, and then measures a window of ``duration_s``:
   bench process itself, and of the whole host from ``/proc/stat`` (which shows
   load from anything else running on the machine).
 
-A row meets the bars when at most 1% of transmissions are late and the p99 is at
-most 5 ms. Everything is then stopped with SIGTERM (SIGKILL after a timeout).
+A row meets the bars when at most 1% of transmissions are late (on air more than
+5 ms after their deadline: handed over late, or in time but sent late by the
+radio) and the p99 is at most 5 ms. Everything is then stopped with SIGTERM
+(SIGKILL after a timeout).
 Results and the machine they were measured on are in ``docs/benchmarks.md``.
 """
 
@@ -108,8 +110,15 @@ class DaemonBenchRow:
 
     @property
     def late_fraction(self) -> float:
-        """Late transmissions over transmissions in the window."""
-        return self.late_tx / self.frames_sent if self.frames_sent else 1.0
+        """Late transmissions over transmissions in the window.
+
+        Late is on air more than 5 ms after the deadline, for either reason: the node
+        handed the frame over late (``late_tx``), or in time and its request still
+        reached the radio late (``late_on_air``: on a saturated host, the router's
+        queue), which is as late for the other nodes.
+        """
+        late = self.late_tx + self.late_on_air
+        return late / self.frames_sent if self.frames_sent else 1.0
 
     @property
     def tx_hz_per_node(self) -> float:
@@ -320,6 +329,7 @@ def bench_swarm(
     swarm: str = "bench",
     routers: int = 1,
     per_process: int = 1,
+    realtime: int | None = None,
     startup_timeout_s: float | None = None,
 ) -> DaemonBenchRow:
     """Start router(s) + world + ``nodes`` nodes, measure a ``duration_s`` window, stop them.
@@ -331,6 +341,10 @@ def bench_swarm(
     With ``routers`` > 1, routers 2.. connect to router 1 and the nodes are dealt out
     to the routers in turn (node a to router (a - 1) mod ``routers``); the world and the
     bench's subscriber use router 1. All of it still runs on this host.
+
+    ``realtime``: the world and the node processes run in the SCHED_RR class at that
+    priority (``--realtime``); the routers and the bench's subscriber (the dashboard)
+    stay in the normal class.
     """
     from swarmd.backends.zenoh_medium import direct_callback
 
@@ -388,12 +402,13 @@ def bench_swarm(
         entities.append(
             session.declare_subscriber(f"swarmd/{swarm}/*/range", direct_callback(on_range))
         )
+        rt = ("--realtime", str(realtime)) if realtime is not None else ()
         procs.spawn("world", "world", "--swarm", swarm, "--nodes", str(nodes),
-                    "--connect", endpoint)  # fmt: skip
+                    "--connect", endpoint, *rt)  # fmt: skip
         for k, group in enumerate(groups):
             addresses = str(group[0]) if len(group) == 1 else f"{group[0]}-{group[-1]}"
             procs.spawn(group_name(group), "run", "--address", addresses, "--swarm", swarm,
-                        "--connect", endpoints[k % routers])  # fmt: skip
+                        "--connect", endpoints[k % routers], *rt)  # fmt: skip
         wanted = {str(a) for a in range(1, nodes + 1)}
         deadline = time.monotonic() + (startup_timeout_s or 60.0 + 2.0 * nodes)
         while time.monotonic() < deadline and not procs.dead():
@@ -550,7 +565,13 @@ def format_detail(row: DaemonBenchRow) -> str:
 
 
 def run_daemon_bench(
-    *, sizes: list[int], duration_s: float, out: TextIO, routers: int = 1, per_process: int = 1
+    *,
+    sizes: list[int],
+    duration_s: float,
+    out: TextIO,
+    routers: int = 1,
+    per_process: int = 1,
+    realtime: int | None = None,
 ) -> int:
     """Benchmark each swarm size in ``sizes`` for ``duration_s``; print a table.
 
@@ -559,7 +580,9 @@ def run_daemon_bench(
     cpus = os.cpu_count() or 1
     out.write(
         f"swarmd bench daemon: {routers} router(s) + world + N nodes, {per_process} per "
-        "process, on loopback, periods "
+        "process, "
+        + ("" if realtime is None else f"world and nodes at SCHED_RR {realtime}, ")
+        + "on loopback, periods "
         f"U[40,80] ms (nominal {1 / MEAN_PERIOD_S:.2f} TX/s per node), {duration_s:g} s "
         f"per size after all are up, {cpus} CPUs\n"
         f"bars: late (> 5 ms) <= {100 * MAX_LATE_FRACTION:g}% of transmissions, "
@@ -569,13 +592,16 @@ def run_daemon_bench(
     out.flush()
     rows = []
     for n in sizes:
-        row = bench_swarm(n, duration_s=duration_s, routers=routers, per_process=per_process)
+        row = bench_swarm(
+            n, duration_s=duration_s, routers=routers, per_process=per_process, realtime=realtime
+        )
         rows.append(row)
         out.write(format_row(row) + "\n")
         out.flush()
     out.write(
-        "\nTX Hz: transmissions per second per node; dist/s: distances received per second "
-        "per ordered pair;\nloss %: receptions the medium destroyed (collisions, half "
+        "\nTX Hz: transmissions per second per node; late %: on air > 5 ms after the deadline "
+        "(handed over late, or air late below);\ndist/s: distances received per second "
+        "per ordered pair; loss %: receptions the medium destroyed (collisions, half "
         "duplex, ...); CPU in % of one core: world, router, mean node,\nthe bench process "
         f"(subscriber), swarm = all of them (of {100 * cpus}%), host = the whole machine "
         f"(of {100 * cpus}%, anything else\nrunning included), steal = CPU the hypervisor "
@@ -587,7 +613,7 @@ def run_daemon_bench(
         out.write(format_detail(row) + "\n")
     out.write(
         "\nair late %: frames handed to the radio in time (5 ms ahead) that went on air > 5 ms "
-        "late all the same\n(their requests queued on the way to the world); "
+        "late all the same\n(their requests queued on the way to the world; counted in late %); "
         "node us/frame: a node's CPU per frame it received or sent; wake/s: voluntary "
         "context switches per second,\nall threads (mean node, world, routers); bundles/s: "
         "zenoh puts carrying the world's air messages.\n"

@@ -438,7 +438,7 @@ def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
 
         return run_daemon_bench(
             sizes=_sizes(args.nodes or "5,10,15,20,25"), duration_s=args.duration or 30.0,
-            out=out, per_process=args.per_process,
+            out=out, per_process=args.per_process, realtime=args.realtime,
         )  # fmt: skip
     if args.target == "sim":
         from swarmd.bench import run_sim_bench
@@ -867,6 +867,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--per-process", type=int, default=1, metavar="K",
         help="daemon: nodes per swarmd run process (1: a process per node, as on robots)",
+    )  # fmt: skip
+    p.add_argument(
+        "--realtime", type=int, default=None, metavar="PRIO",
+        help="daemon: run the world and the nodes with --realtime PRIO (SCHED_RR; needs "
+        "root); the routers and the bench's subscriber stay in the normal class",
     )  # fmt: skip
     p.set_defaults(func=cmd_bench)
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import time
 
 import pytest
 
-from swarmd.bench_daemon import _window_p99, run_daemon_bench
+from swarmd.bench_daemon import DaemonBenchRow, _window_p99, run_daemon_bench
 
 
 def test_daemon_bench_prints_a_row() -> None:
@@ -36,3 +37,12 @@ def test_window_p99_comes_from_histogram_differences() -> None:
     assert pooled == pytest.approx(0.0010)
     # A node without a sample in the window: no figure.
     assert _window_p99(before, {1: after[1], 2: before[2]}) == (None, None)
+
+
+def test_a_frame_sent_late_by_the_radio_is_late_too() -> None:
+    """The late bar counts frames on air > 5 ms after their deadline, for either reason."""
+    row = DaemonBenchRow(25, 30.0, 1000, 4, 0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0, 0, 2)
+    assert row.late_fraction == pytest.approx(0.004) and row.meets
+    # In time at the node, late on air (the request queued on a starved router).
+    starved = dataclasses.replace(row, late_on_air=20)
+    assert starved.late_fraction == pytest.approx(0.024) and not starved.meets
