@@ -59,9 +59,17 @@ def test_realtime_puts_every_thread_of_the_node_in_sched_rr() -> None:
         node.communicate()
 
 
+@pytest.mark.parametrize("command", ["run", "world"])
 @pytest.mark.parametrize("priority", ["0", "100"])
-def test_a_realtime_priority_out_of_range_is_a_one_line_error(priority: str) -> None:
-    node = _start_node("--realtime", priority)
+def test_a_realtime_priority_out_of_range_is_a_one_line_error(command: str, priority: str) -> None:
+    if command == "run":
+        node = _start_node("--realtime", priority)
+    else:
+        node = subprocess.Popen(
+            [sys.executable, "-m", "swarmd", "world", "--swarm", "t", "--connect",
+             f"tcp/127.0.0.1:{free_port()}", "--realtime", priority],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        )  # fmt: skip
     _, err = node.communicate(timeout=30)
     assert node.returncode == 2
     lines = err.decode().strip().splitlines()
