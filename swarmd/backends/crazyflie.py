@@ -381,8 +381,14 @@ class _Link:
                 self._sender.join(timeout=3.0)
             cf, self._cf = self._cf, None
             if cf is not None:
-                with contextlib.suppress(Exception):
-                    cf.close_link()
+                # cflib can deadlock closing a link that fails at the same moment (two of
+                # its threads stop its link statistics and join each other): give it a few
+                # seconds on a daemon thread, then abandon it rather than hang the shutdown.
+                closer = threading.Thread(
+                    target=_close_link_quietly, args=(cf,), name="swarmd-cf-close", daemon=True
+                )
+                closer.start()
+                closer.join(timeout=_CLOSE_TIMEOUT_S)
 
     # -- loop thread
 
@@ -394,6 +400,14 @@ class _Link:
         for packet in packets:
             q.put_nowait(packet)
         return True
+
+
+_CLOSE_TIMEOUT_S: Final = 3.0
+
+
+def _close_link_quietly(cf: Any) -> None:
+    with contextlib.suppress(Exception):
+        cf.close_link()
 
 
 class CrazyflieBackend:
