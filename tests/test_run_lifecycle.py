@@ -13,14 +13,17 @@ import pytest
 from tests.backends import free_port
 
 
-def _start_node(*flags: str) -> subprocess.Popen[bytes]:
-    """A node whose router does not exist (client mode waits for it forever)."""
+def _start(command: str, *flags: str) -> subprocess.Popen[bytes]:
+    """``swarmd COMMAND`` whose router does not exist (client mode waits for it forever)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     return subprocess.Popen(
-        [sys.executable, "-m", "swarmd", "run", "--address", "1", "--swarm", "t",
-         "--connect", endpoint, *flags],
+        [sys.executable, "-m", "swarmd", command, "--swarm", "t", "--connect", endpoint, *flags],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )  # fmt: skip
+
+
+def _start_node(*flags: str) -> subprocess.Popen[bytes]:
+    return _start("run", "--address", "1", *flags)
 
 
 def _threads(pid: int) -> list[int]:
@@ -62,14 +65,7 @@ def test_realtime_puts_every_thread_of_the_node_in_sched_rr() -> None:
 @pytest.mark.parametrize("command", ["run", "world"])
 @pytest.mark.parametrize("priority", ["0", "100"])
 def test_a_realtime_priority_out_of_range_is_a_one_line_error(command: str, priority: str) -> None:
-    if command == "run":
-        node = _start_node("--realtime", priority)
-    else:
-        node = subprocess.Popen(
-            [sys.executable, "-m", "swarmd", "world", "--swarm", "t", "--connect",
-             f"tcp/127.0.0.1:{free_port()}", "--realtime", priority],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        )  # fmt: skip
+    node = _start(command, "--realtime", priority)
     _, err = node.communicate(timeout=30)
     assert node.returncode == 2
     lines = err.decode().strip().splitlines()
