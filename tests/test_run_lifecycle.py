@@ -65,7 +65,8 @@ def test_realtime_puts_every_thread_of_the_node_in_sched_rr() -> None:
 @pytest.mark.parametrize("command", ["run", "world"])
 @pytest.mark.parametrize("priority", ["0", "100"])
 def test_a_realtime_priority_out_of_range_is_a_one_line_error(command: str, priority: str) -> None:
-    node = _start(command, "--realtime", priority)
+    flags = ("--realtime", priority)
+    node = _start_node(*flags) if command == "run" else _start(command, *flags)
     _, err = node.communicate(timeout=30)
     assert node.returncode == 2
     lines = err.decode().strip().splitlines()
