@@ -35,6 +35,7 @@ from typing import Any, Final
 from swarmd.bench_daemon import SwarmProcesses, open_client_session
 
 __all__ = [
+    "DRONE_WORLD_TOML",
     "ESTIMATING_NODE_TOML",
     "INIT_S",
     "LEADER",
@@ -55,7 +56,9 @@ INIT_S: Final = 32.0
 #: Width of the windows of the error series, s.
 WINDOW_S: Final = 10.0
 
-_WORLD_TOML: Final = """
+#: A world of drones on a 2 m grid flying the random initialisation flight for
+#: ``init_s`` (also the world of tests/test_e2e_estimation.py and the onboard test).
+DRONE_WORLD_TOML: Final = """
 swarm = "{swarm}"
 seed = {seed}
 nodes = {nodes}
@@ -69,11 +72,16 @@ height_m = 1.0
 enabled = true
 init_s = {init_s}
 init_v_max_m_s = 1.5
-then = "formation"
+"""
+
+_WORLD_TOML: Final = (
+    DRONE_WORLD_TOML
+    + """then = "formation"
 formation_leader = {leader}
 [drones.formation_places]
 {places}
 """
+)
 
 #: A virtual node that estimates: it ranges every 15-25 ms and publishes relpose at the
 #: default 10 Hz (also what tests/test_e2e_estimation.py runs).

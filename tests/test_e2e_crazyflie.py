@@ -17,6 +17,7 @@ import pytest
 
 pytest.importorskip("cflib")
 
+from swarmd.daemon_formation import DRONE_WORLD_TOML
 from tests.test_e2e_daemon import Swarm, all_pairs, free_port, observer_session, shut_down
 
 SWARM = "e2e"
@@ -111,22 +112,6 @@ def test_crazyflie_link_loss_and_return(mixed: Swarm) -> None:
     assert mixed.health[CRAZYFLIE]["backend"]["reconnects"] >= 1
 
 
-ONBOARD_WORLD_TOML = """
-swarm = "{swarm}"
-seed = 11
-nodes = 4
-[zenoh]
-connect = ["{endpoint}"]
-[mobility]
-model = "static-grid"
-spacing_m = 2.0
-height_m = 1.0
-[drones]
-enabled = true
-init_s = 600.0
-init_v_max_m_s = 1.5
-"""
-
 ONBOARD_NODE_TOML = """
 swarm = "{swarm}"
 [node]
@@ -162,7 +147,9 @@ def test_onboard_crazyflie_node_publishes_relpose_converging_to_truth(tmp_path: 
     sw = Swarm(f"tcp/127.0.0.1:{free_port()}")
     observer = _Observer()
     world = tmp_path / "world.toml"
-    world.write_text(ONBOARD_WORLD_TOML.format(swarm=swarm, endpoint=sw.endpoint))
+    world.write_text(
+        DRONE_WORLD_TOML.format(swarm=swarm, endpoint=sw.endpoint, seed=11, nodes=4, init_s=600.0)
+    )
     cf_port = udp_port()
     node = tmp_path / "node4.toml"
     node.write_text(ONBOARD_NODE_TOML.format(swarm=swarm, endpoint=sw.endpoint,

@@ -24,7 +24,7 @@ from typing import Any
 
 import pytest
 
-from swarmd.daemon_formation import ESTIMATING_NODE_TOML
+from swarmd.daemon_formation import DRONE_WORLD_TOML, ESTIMATING_NODE_TOML
 from tests.test_e2e_daemon import observer_session, shut_down
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,22 +34,6 @@ NODES = (1, 2, 3)
 TOLERANCE_M = 0.3
 #: Each pair's median error over this last window must be within the tolerance, s.
 WINDOW_S = 4.0
-
-WORLD_TOML = """
-swarm = "{swarm}"
-seed = 7
-nodes = 3
-[zenoh]
-connect = ["{endpoint}"]
-[mobility]
-model = "static-grid"
-spacing_m = 2.0
-height_m = 1.0
-[drones]
-enabled = true
-init_s = 600.0
-init_v_max_m_s = 1.5
-"""
 
 NODE_TOML = ESTIMATING_NODE_TOML
 
@@ -149,7 +133,9 @@ def test_published_relative_positions_converge_to_the_worlds_truth(tmp_path: Pat
                                       stdout=quiet, stderr=quiet))  # fmt: skip
 
     world = tmp_path / "world.toml"
-    world.write_text(WORLD_TOML.format(swarm=SWARM, endpoint=endpoint))
+    world.write_text(
+        DRONE_WORLD_TOML.format(swarm=SWARM, endpoint=endpoint, seed=7, nodes=3, init_s=600.0)
+    )
     observer = _Observer()
     spawn("router", "--listen", endpoint)
     session: Any = observer_session(endpoint)
