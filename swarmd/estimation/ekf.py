@@ -46,6 +46,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from typing import Final
 
 from swarmd.estimation.events import (
     Covariance3,
@@ -328,6 +329,37 @@ class RelativeEKF:
         c11 = t10 * g10 + t11 * g11 + r2 * k1 * k1
         c12 = t10 * g20 + t11 * g21 + t12 + r2 * k1 * k2
         c22 = t20 * g20 + t21 * g21 + t22 + r2 * k2 * k2
+        c00, c11, c22 = _loaded_diagonal(c00, c01, c02, c11, c12, c22)
         self.p00, self.p01, self.p02, self.p11, self.p12, self.p22 = c00, c01, c02, c11, c12, c22
         cov = Covariance3(c00, c01, c02, c11, c12, c22)
         return PoseUpdated(RelativePose(t, self.peer, self.x, self.y, self.yaw, cov), innovation)
+
+
+#: Smallest Cholesky pivot allowed, relative to the largest variance (see below).
+_MIN_PIVOT: Final = 1e-12
+
+
+def _loaded_diagonal(
+    c00: float, c01: float, c02: float, c11: float, c12: float, c22: float
+) -> tuple[float, float, float]:
+    """P's diagonal, loaded just enough that P stays safely positive definite.
+
+    The Joseph form keeps P symmetric and, in exact arithmetic, positive definite;
+    in floating point a distance far more precise than the prior (P's eigenvalues
+    1e16 apart) can leave it a rounding error indefinite. When a Cholesky pivot
+    falls below ``_MIN_PIVOT`` of the largest variance, the diagonal is raised by
+    that much (doubling until the pivots clear it): a shift of every eigenvalue by
+    less than 1e-11 of the largest, nothing at ordinary conditioning.
+    """
+    floor = _MIN_PIVOT * max(c00, c11, c22)
+    load = 0.0
+    for _ in range(64):
+        a, b, c = c00 + load, c11 + load, c22 + load
+        if a > floor:
+            s11 = b - c01 * c01 / a
+            if s11 > floor:
+                s12 = c12 - c01 * c02 / a
+                if c - c02 * c02 / a - s12 * s12 / s11 > floor:
+                    return a, b, c
+        load = 2.0 * load if load else floor
+    return a, b, c

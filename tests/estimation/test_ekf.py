@@ -7,7 +7,7 @@ import random
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from swarmd.bench import NumpyRelativeEKF
@@ -178,6 +178,8 @@ def test_noise_free_filter_converges_to_truth_under_the_initialization_manoeuvre
     r_distance=st.sampled_from([1e-4, 0.1, 3.0]),
     p0=st.sampled_from([(1e-6, 1e-6, 1e-6), (10.0, 10.0, 0.1), (1e4, 1e4, 10.0)]),
 )
+# Eigenvalues 1e16 apart: the Joseph form alone left P a rounding error indefinite.
+@example(seed=2627918456, r_distance=1e-4, p0=(1e4, 1e4, 10.0))
 def test_covariance_stays_symmetric_positive_definite(
     seed: int, r_distance: float, p0: tuple[float, float, float]
 ) -> None:
