@@ -38,7 +38,6 @@ import dataclasses
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -46,6 +45,8 @@ import threading
 import time
 from pathlib import Path
 from typing import IO, Any, Final, TextIO
+
+from swarmd.daemon import free_port
 
 #: The bars of the issue: late transmissions (fraction) and RX-to-publish p99 (ms).
 MAX_LATE_FRACTION: Final = 0.01
@@ -148,13 +149,6 @@ class DaemonBenchRow:
             and self.p99_ms is not None
             and self.p99_ms <= MAX_P99_MS
         )
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _cpu_seconds(pid: int | None = None) -> float:

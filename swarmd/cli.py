@@ -11,9 +11,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Coroutine, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO, TypeVar
+from typing import TYPE_CHECKING, Any, TextIO, TypeVar
 
 if TYPE_CHECKING:
     from pydantic import BaseModel
@@ -28,6 +28,22 @@ EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
 class InputError(Exception):
     """Bad input from the user: reported in one line, exit code 2."""
+
+
+class HostRefused(Exception):
+    """A valid configuration this host refused (an endpoint in use): one line, exit code 1."""
+
+
+def _serve(main: Coroutine[Any, Any, int]) -> int:
+    """Run a daemon's main coroutine; a zenoh session that cannot open is :class:`HostRefused`."""
+    import asyncio
+
+    from swarmd.daemon import SessionError
+
+    try:
+        return asyncio.run(main)
+    except SessionError as exc:
+        raise HostRefused(str(exc)) from None
 
 
 def _add_ranging_options(p: argparse.ArgumentParser) -> None:
@@ -187,7 +203,6 @@ def node_addresses(text: str) -> list[int]:
 
 
 def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
-    import asyncio
 
     from swarmd.backends.base import load_backend
     from swarmd.config import NodeConfig
@@ -212,11 +227,10 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
                 check(config.backends.get(config.node.backend, {}))
     except ValueError as exc:
         raise InputError(str(exc)) from exc
-    return asyncio.run(run_nodes(configs))
+    return _serve(run_nodes(configs))
 
 
 def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
-    import asyncio
 
     from swarmd.config import WorldConfig
     from swarmd.world import run_world
@@ -234,27 +248,25 @@ def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
             enter_realtime(args.realtime)
         except ValueError as exc:
             raise InputError(str(exc)) from exc
-    return asyncio.run(run_world(config))
+    return _serve(run_world(config))
 
 
 def cmd_router(args: argparse.Namespace, out: TextIO) -> int:
-    import asyncio
 
     from swarmd.config import RouterConfig
     from swarmd.daemon import run_router
 
     config = _load_config(RouterConfig, args, _zenoh_overrides(args))
-    return asyncio.run(run_router(config))
+    return _serve(run_router(config))
 
 
 def cmd_watch(args: argparse.Namespace, out: TextIO) -> int:
-    import asyncio
 
     from swarmd.watch import run_watch
 
     if args.refresh <= 0:
         raise InputError("--refresh must be > 0")
-    return asyncio.run(
+    return _serve(
         run_watch(
             args.connect or ["tcp/127.0.0.1:7447"], args.swarm, out=out,
             refresh_s=args.refresh, once_after_s=args.once,
@@ -957,6 +969,9 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
     except InputError as exc:
         print(f"swarmd {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except HostRefused as exc:
+        print(f"swarmd {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
     except BrokenPipeError:
         return EXIT_OK
     except KeyboardInterrupt:

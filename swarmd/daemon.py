@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import re
 import signal
+import socket
 import threading
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
@@ -19,6 +21,39 @@ from swarmd.backends.base import load_backend
 from swarmd.config import NodeConfig, RouterConfig, zenoh_config
 
 _T = TypeVar("_T")
+
+_ports_handed_out: set[int] = set()
+
+
+def free_port(kind: socket.SocketKind = socket.SOCK_STREAM) -> int:
+    """A port on 127.0.0.1 free a moment ago and never handed out before by this process.
+
+    The port goes to a child process that binds it later; until then the kernel may
+    offer it again, so without the memory two children could be given the same port
+    (one of them then fails to listen, or talks to the wrong server).
+    """
+    held: list[socket.socket] = []
+    try:
+        while True:
+            s = socket.socket(socket.AF_INET, kind)
+            held.append(s)  # held bound until the end: the next bind gets another port
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+            if port not in _ports_handed_out:
+                _ports_handed_out.add(port)
+                return port
+    finally:
+        for s in held:
+            s.close()
+
+
+class SessionError(RuntimeError):
+    """The zenoh session could not open (an endpoint that cannot listen, a bad certificate)."""
+
+
+def _zenoh_reason(exc: BaseException) -> str:
+    """zenoh's message without the Rust source locations it appends."""
+    return re.sub(r"\s+at\s+\S+\.rs:\d+\.?", "", str(exc)).strip() or type(exc).__name__
 
 
 def install_stop_handlers(stop: asyncio.Event) -> None:
@@ -97,22 +132,25 @@ async def open_session(config: Any, stop: asyncio.Event | None = None) -> Any:
 
     Opening waits for the configured routers, forever in client mode: a process
     waiting for its router must still stop at SIGTERM (a session that opens later
-    is closed by its thread).
+    is closed by its thread). Raises :class:`SessionError` when zenoh refuses to
+    open (an endpoint taken by another process, unreadable TLS files).
     """
     import zenoh
 
     opening: asyncio.Future[Any] = in_daemon_thread(zenoh.open, config)
-    if stop is None:
-        return await opening
-    stopping: asyncio.Future[Any] = asyncio.ensure_future(stop.wait())
+    if stop is not None:
+        stopping: asyncio.Future[Any] = asyncio.ensure_future(stop.wait())
+        try:
+            await asyncio.wait({opening, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopping.cancel()
+        if not opening.done():
+            opening.cancel()
+            return None
     try:
-        await asyncio.wait({opening, stopping}, return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        stopping.cancel()
-    if opening.done():
-        return opening.result()
-    opening.cancel()
-    return None
+        return await opening
+    except zenoh.ZError as exc:
+        raise SessionError(f"cannot open the zenoh session: {_zenoh_reason(exc)}") from None
 
 
 async def close_session(session: Any) -> None:

@@ -22,7 +22,6 @@ import bisect
 import contextlib
 import json
 import math
-import socket
 import statistics
 import tempfile
 import threading
@@ -33,6 +32,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from swarmd.bench_daemon import SwarmProcesses, open_client_session
+from swarmd.daemon import free_port
 
 __all__ = [
     "DRONE_WORLD_TOML",
@@ -203,12 +203,6 @@ class FormationSwarm:
         return None
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @contextlib.contextmanager
 def formation_swarm(
     directory: Path, *, swarm: str = "formation", seed: int = 3, init_s: float = INIT_S
@@ -217,7 +211,7 @@ def formation_swarm(
 
     Returns once the world answers ``stats`` (within 20 s, else RuntimeError).
     """
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     places = "\n".join(f"{f} = [{x}, {y}]" for f, (x, y) in PLACES.items())
     world = directory / "world.toml"
     world.write_text(_WORLD_TOML.format(

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import signal
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TextIO
+from typing import IO, Any, TextIO
 
 from swarmd.mac.ranging import RangingConfig
 from swarmd.replay import Replay
@@ -73,13 +76,52 @@ def run_offline_demo(*, nodes: int, duration_s: float, seed: int, out: TextIO) -
 # -- the live demo: router + world + N nodes as real processes ------------------------------------
 
 
-def _spawn(args: list[str], env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+def _spawn(args: list[str], stderr: IO[bytes]) -> subprocess.Popen[bytes]:
+    """``swarmd ARGS`` as a child, its stderr to a file (a pipe nobody reads would fill up)."""
     return subprocess.Popen(
         [sys.executable, "-m", "swarmd", *args],
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        env=env,
+        stderr=stderr,
+        preexec_fn=_death_signal(),
     )
+
+
+def _death_signal() -> Callable[[], object] | None:
+    """For a child, before exec: SIGTERM when the demo dies, even by SIGKILL (Linux prctl).
+
+    Otherwise a killed demo leaves its router, world and nodes running, the nodes
+    retrying their router forever. The function is looked up here, in the parent,
+    so that the child only calls it.
+    """
+    import ctypes
+
+    try:
+        prctl = ctypes.CDLL(None).prctl
+    except (OSError, AttributeError):  # not Linux
+        return None
+    pr_set_pdeathsig = 1
+    return functools.partial(prctl, pr_set_pdeathsig, signal.SIGTERM)
+
+
+def _command(proc: subprocess.Popen[bytes]) -> str:
+    """``swarmd router --listen ...``: how a child was started, for messages."""
+    return " ".join(["swarmd", *map(str, proc.args[3:])])  # type: ignore[index]
+
+
+def _tail(log: IO[bytes], size: int = 400) -> str:
+    log.seek(0)
+    return log.read().decode(errors="replace")[-size:].strip()
+
+
+async def _first_exit(procs: list[subprocess.Popen[bytes]]) -> subprocess.Popen[bytes]:
+    """The first of ``procs`` to exit (polled: they are not asyncio's children)."""
+    import asyncio
+
+    while True:
+        for proc in procs:
+            if proc.poll() is not None:
+                return proc
+        await asyncio.sleep(0.2)
 
 
 def run_live_demo(
@@ -89,40 +131,44 @@ def run_live_demo(
     import asyncio
 
     endpoint = listen
-    procs: list[subprocess.Popen[bytes]] = []
     samples: dict[tuple[int, int], list[tuple[float, float]]] = {}
     truth: dict[str, tuple[float, float, float]] = {}
-    try:
-        procs.append(_spawn(["router", "--listen", endpoint]))
-        procs.append(
-            _spawn(["world", "--swarm", swarm, "--nodes", str(nodes), "--connect", endpoint])
-        )
-        for addr in range(1, nodes + 1):
-            procs.append(
-                _spawn(["run", "--address", str(addr), "--swarm", swarm, "--connect", endpoint])
+    # The router's stderr, and everybody else's (files: a pipe nobody reads fills up).
+    with tempfile.TemporaryFile() as router_log, tempfile.TemporaryFile() as log:
+        logs = (router_log, log)
+        procs: list[subprocess.Popen[bytes]] = []
+        try:
+            procs.append(_spawn(["router", "--listen", endpoint], logs[0]))
+            world = ["world", "--swarm", swarm, "--nodes", str(nodes), "--connect", endpoint]
+            procs.append(_spawn(world, logs[1]))
+            for addr in range(1, nodes + 1):
+                node = ["run", "--address", str(addr), "--swarm", swarm, "--connect", endpoint]
+                procs.append(_spawn(node, logs[1]))
+            out.write(
+                f"swarmd demo: router on {endpoint}, world and {nodes} nodes in swarm {swarm!r}, "
+                f"ranging for {duration_s:g} s once all are up\n"
+                f"  watch it live:  swarmd watch --connect {endpoint} --swarm {swarm}\n"
             )
-        out.write(
-            f"swarmd demo: router on {endpoint}, world and {nodes} nodes in swarm {swarm!r}, "
-            f"ranging for {duration_s:g} s once all are up\n"
-            f"  watch it live:  swarmd watch --connect {endpoint} --swarm {swarm}\n"
-        )
-        out.flush()
-        asyncio.run(_collect(endpoint, swarm, nodes, duration_s, samples, truth))
-    except RuntimeError as exc:
-        out.write(f"swarmd demo: {exc}\n")
-    finally:
-        for proc in reversed(procs):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in procs:
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-    failed = [p for p in procs if p.returncode not in (0, -signal.SIGTERM)]
-    for proc in failed:
-        err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
-        out.write(f"process {proc.args!r} exited with {proc.returncode}: {err[-400:]}\n")
+            out.flush()
+            asyncio.run(_collect(endpoint, swarm, nodes, duration_s, samples, truth, procs))
+        except RuntimeError as exc:
+            out.write(f"swarmd demo: {exc}\n")
+        finally:
+            for proc in reversed(procs):
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
+            for proc in procs:
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        failed = [p for p in procs if p.returncode not in (0, -signal.SIGTERM)]
+        for proc in failed:
+            out.write(f"{_command(proc)!r} exited with {proc.returncode}\n")
+        if failed:
+            for log in logs:
+                if tail := _tail(log):
+                    out.write(tail + "\n")
     _summarise(samples, truth, out)
     if plot is not None and samples:
         _plot_live(samples, truth, plot)
@@ -137,13 +183,23 @@ async def _collect(
     duration_s: float,
     samples: dict[tuple[int, int], list[tuple[float, float]]],
     truth: dict[str, tuple[float, float, float]],
+    procs: list[subprocess.Popen[bytes]],
 ) -> None:
+    """Wait for every node's token, then keep the distances and the truth for ``duration_s``.
+
+    A child that exits meanwhile (a router that cannot listen, say) ends the demo at once.
+    """
     import asyncio
 
     from swarmd.config import ZenohSection, zenoh_config
     from swarmd.daemon import close_session, open_session
 
-    session = await open_session(zenoh_config(ZenohSection(connect=[endpoint])))
+    exited = asyncio.ensure_future(_first_exit(procs))
+    gone = asyncio.Event()
+    exited.add_done_callback(lambda _: gone.set())
+    session = await open_session(zenoh_config(ZenohSection(connect=[endpoint])), gone)
+    if session is None:
+        raise RuntimeError(f"{_command(exited.result())!r} stopped early, so the demo did")
     loop = asyncio.get_running_loop()
 
     def on_range(sample: Any) -> None:
@@ -171,20 +227,25 @@ async def _collect(
     token_sub = session.liveliness().declare_subscriber(
         f"swarmd/{swarm}/*/alive", on_alive, history=True
     )
+    up = asyncio.ensure_future(all_up.wait())
     try:
-        try:
-            await asyncio.wait_for(all_up.wait(), timeout=60.0)
-        except TimeoutError:
-            raise RuntimeError(f"only nodes {sorted(alive)} came up within 60 s") from None
-        samples.clear()
-        subs = [
-            session.declare_subscriber(f"swarmd/{swarm}/*/range", on_range),
-            session.declare_subscriber(f"swarmd/{swarm}/world/truth", on_truth),
-        ]
-        await asyncio.sleep(duration_s)
-        for sub in subs:
-            sub.undeclare()
+        await asyncio.wait({up, exited}, timeout=60.0, return_when=asyncio.FIRST_COMPLETED)
+        if not exited.done() and not up.done():
+            raise RuntimeError(f"only nodes {sorted(alive)} came up within 60 s")
+        if not exited.done():
+            samples.clear()
+            subs = [
+                session.declare_subscriber(f"swarmd/{swarm}/*/range", on_range),
+                session.declare_subscriber(f"swarmd/{swarm}/world/truth", on_truth),
+            ]
+            await asyncio.wait({exited}, timeout=duration_s)
+            for sub in subs:
+                sub.undeclare()
+        if exited.done():
+            raise RuntimeError(f"{_command(exited.result())!r} stopped early, so the demo did")
     finally:
+        up.cancel()
+        exited.cancel()
         token_sub.undeclare()
         await close_session(session)
 

@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, TextIO
 
-from swarmd.bench_daemon import SwarmProcesses, free_port, node_counters, open_client_session
+from swarmd.bench_daemon import SwarmProcesses, node_counters, open_client_session
+from swarmd.daemon import free_port
 from swarmd.mac.dstwr import TS_WRAP
 from swarmd.progress import progress_bar
 from swarmd.sim.clock import TICKS_PER_S

@@ -318,13 +318,12 @@ async def run_watch(
     extra: dict[str, Any] | None = None,
 ) -> int:
     """Open a client session to ``connect`` (waiting for a router), :func:`watch`, close."""
-    import zenoh
-
     from swarmd.config import ZenohSection, zenoh_config
+    from swarmd.daemon import close_session, open_session
 
     section = ZenohSection(mode="client", connect=connect, extra=extra or {})
-    session = await asyncio.to_thread(zenoh.open, zenoh_config(section))
+    session = await open_session(zenoh_config(section))
     try:
         return await watch(session, swarm, out=out, refresh_s=refresh_s, once_after_s=once_after_s)
     finally:
-        await asyncio.to_thread(session.close)
+        await close_session(session)

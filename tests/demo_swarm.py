@@ -17,13 +17,9 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+from swarmd.daemon import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def swarmd(*args: str, **kw: object) -> subprocess.Popen[bytes]:
@@ -45,6 +41,21 @@ def stop(proc: subprocess.Popen[bytes], sig: int = signal.SIGINT, timeout: float
         return proc.wait()
 
 
+def wait_port(
+    port: int, timeout: float, proc: subprocess.Popen[bytes] | None = None, log: Path | None = None
+) -> None:
+    """Until something listens on 127.0.0.1:``port``; fails at once if ``proc`` exits."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(log.read_text() if log is not None else f"exit {proc.returncode}")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise AssertionError(f"nothing listens on {port}")
+
+
 @contextlib.contextmanager
 def demo_swarm(swarm: str, nodes: int, tmp: Path, duration_s: float = 300.0) -> Iterator[str]:
     """``swarmd demo`` on a free port for the block; yields the router's endpoint."""
@@ -54,8 +65,7 @@ def demo_swarm(swarm: str, nodes: int, tmp: Path, duration_s: float = 300.0) -> 
                   endpoint, "--swarm", swarm, "--plot", str(tmp / "demo.png"),
                   stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
     try:
-        time.sleep(0.5)
-        assert proc.poll() is None, (tmp / "demo.log").read_text()
+        wait_port(int(endpoint.rsplit(":", 1)[1]), 30.0, proc, tmp / "demo.log")
         yield endpoint
     finally:
         # SIGINT: the demo stops its router, world and nodes before it exits.

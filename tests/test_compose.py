@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -30,6 +29,7 @@ import yaml
 
 from swarmd.compose import compose_file, write_compose
 from swarmd.config import NodeConfig, WorldConfig, env_overrides
+from swarmd.daemon import free_port
 
 REPO = Path(__file__).resolve().parent.parent
 SUBNET = "10.211.0"  # test-only addresses, inside namespaces this test creates
@@ -250,13 +250,6 @@ STAND_IN = textwrap.dedent(
 _ORPHAN_GUARD = ["setpriv", "--pdeathsig", "KILL"] if shutil.which("setpriv") else []
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 @contextmanager
 def _running(
     services: dict[str, dict[str, Any]], net: Network, program: list[str], logs: Path
@@ -298,7 +291,7 @@ def _run_swarm(
 ) -> None:
     reason = _netns_unavailable()
     namespaces = reason is None
-    port = 7447 if namespaces else _free_port()  # own namespaces: the default port is free
+    port = 7447 if namespaces else free_port()  # own namespaces: the default port is free
     text = compose_file(nodes, swarm=swarm, router_port=port)
     (tmp_path / "docker-compose.yml").write_text(text)
     services = _services(text)

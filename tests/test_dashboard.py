@@ -18,9 +18,10 @@ from typing import Any
 
 import pytest
 
+from swarmd.daemon import free_port
 from swarmd.dashboard.server import Hub, parse_http
 from swarmd.observe import Sample
-from tests.demo_swarm import ROOT, demo_swarm, free_port, stop, swarmd
+from tests.demo_swarm import ROOT, demo_swarm, stop, swarmd, wait_port
 
 CHROMIUM = Path("/usr/bin/chromium")
 SWARM = "dash"
@@ -83,16 +84,6 @@ def test_the_page_needs_nothing_from_outside() -> None:
         assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}", path.read_text()), path
 
 
-def wait_port(port: int, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.1)
-    raise AssertionError(f"nothing listens on {port}")
-
-
 @pytest.fixture(scope="module")
 def dashboard(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     if not CHROMIUM.exists():
@@ -104,7 +95,7 @@ def dashboard(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         proc = swarmd("dashboard", "--connect", endpoint, "--swarm", SWARM,
                       "--http", f"127.0.0.1:{port}")  # fmt: skip
         try:
-            wait_port(port, 20.0)
+            wait_port(port, 20.0, proc)
             yield f"http://127.0.0.1:{port}/"
         finally:
             assert stop(proc) == 0

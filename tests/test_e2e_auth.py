@@ -22,8 +22,9 @@ from typing import Any
 import pytest
 
 from swarmd.backends.medium_wire import decode_bundle, encode_tx
+from swarmd.daemon import free_port
 from swarmd.keys import new_key_entry
-from tests.test_e2e_daemon import ROOT, free_port, observer_session, shut_down
+from tests.test_e2e_daemon import ROOT, observer_session, shut_down
 
 SWARM = "auth"
 

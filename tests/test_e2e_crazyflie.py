@@ -9,6 +9,7 @@ driver. The test sees them only through the public zenoh API.
 from __future__ import annotations
 
 import signal
+import socket
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -17,20 +18,13 @@ import pytest
 
 pytest.importorskip("cflib")
 
+from swarmd.daemon import free_port
 from swarmd.daemon_formation import DRONE_WORLD_TOML
-from tests.test_e2e_daemon import Swarm, all_pairs, free_port, observer_session, shut_down
+from tests.test_e2e_daemon import Swarm, all_pairs, observer_session, shut_down
 
 SWARM = "e2e"
 VIRTUAL = [1, 2, 3]
 CRAZYFLIE = 4
-
-
-def udp_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +45,7 @@ def mixed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Swarm]:
             f"swarmd/{SWARM}/*/alive", sw.on_alive, history=True
         ),
     ]
-    cf_port = udp_port()
+    cf_port = free_port(socket.SOCK_DGRAM)
     node_toml = tmp_path_factory.mktemp("crazyflie") / "node4.toml"
     node_toml.write_text(
         f'swarm = "{SWARM}"\n[node]\naddress = {CRAZYFLIE}\nbackend = "crazyflie"\n'
@@ -150,7 +144,7 @@ def test_onboard_crazyflie_node_publishes_relpose_converging_to_truth(tmp_path: 
     world.write_text(
         DRONE_WORLD_TOML.format(swarm=swarm, endpoint=sw.endpoint, seed=11, nodes=4, init_s=600.0)
     )
-    cf_port = udp_port()
+    cf_port = free_port(socket.SOCK_DGRAM)
     node = tmp_path / "node4.toml"
     node.write_text(ONBOARD_NODE_TOML.format(swarm=swarm, endpoint=sw.endpoint,
                                              address=CRAZYFLIE, port=cf_port))  # fmt: skip

@@ -11,7 +11,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -23,16 +22,12 @@ from typing import Any
 import pytest
 import zenoh
 
+from swarmd.daemon import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMAS = ROOT / "docs" / "schemas"
 SWARM = "e2e"
 NODES = [1, 2, 3, 4, 5]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def observer_session(endpoint: str) -> zenoh.Session:

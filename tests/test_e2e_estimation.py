@@ -24,6 +24,7 @@ from typing import Any
 
 import pytest
 
+from swarmd.daemon import free_port
 from swarmd.daemon_formation import DRONE_WORLD_TOML, ESTIMATING_NODE_TOML
 from tests.test_e2e_daemon import observer_session, shut_down
 
@@ -36,14 +37,6 @@ TOLERANCE_M = 0.3
 WINDOW_S = 4.0
 
 NODE_TOML = ESTIMATING_NODE_TOML
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class _Observer:
@@ -123,7 +116,7 @@ def wait_for_convergence(
 
 def test_published_relative_positions_converge_to_the_worlds_truth(tmp_path: Path) -> None:
     jsonschema = pytest.importorskip("jsonschema")
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     procs: list[subprocess.Popen[bytes]] = []
 

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_e2e_daemon import Swarm, all_pairs, free_port, observer_session, shut_down
+from swarmd.daemon import free_port
+from tests.test_e2e_daemon import Swarm, all_pairs, observer_session, shut_down
 
 SWARM = "e2e-serial"
 VIRTUAL = [1, 2]

@@ -19,8 +19,9 @@ from typing import Any
 import pytest
 
 from swarmd.api import TdmaPayload
+from swarmd.daemon import free_port
 from swarmd.sim.tdma_check import check_schedule
-from tests.test_e2e_daemon import ROOT, free_port, observer_session, shut_down
+from tests.test_e2e_daemon import ROOT, observer_session, shut_down
 
 SWARM = "tdma"
 NODES = list(range(1, 9))

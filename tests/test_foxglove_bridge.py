@@ -23,9 +23,10 @@ from typing import Any
 
 import pytest
 
+from swarmd.daemon import free_port
 from swarmd.foxglove_bridge import Bridge
 from swarmd.observe import Estimate, LiveState, Sample, relpose_estimates
-from tests.demo_swarm import demo_swarm, free_port, stop, swarmd
+from tests.demo_swarm import demo_swarm, stop, swarmd, wait_port
 
 jsonschema = pytest.importorskip("jsonschema")
 pytest.importorskip("foxglove")
@@ -143,16 +144,6 @@ def test_live_state_counts_what_it_cannot_read() -> None:
     assert relpose_estimates({"peers": [{"peer": 300, "x": 1, "y": 2}, {"peer": 2, "x": 1}]}) == []
 
 
-def wait_port(port: int, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.1)
-    raise AssertionError(f"nothing listens on {port}")
-
-
 @pytest.fixture(scope="module")
 def bridge(tmp_path_factory: pytest.TempPathFactory) -> Iterator[int]:
     tmp: Path = tmp_path_factory.mktemp("foxglove")
@@ -160,7 +151,7 @@ def bridge(tmp_path_factory: pytest.TempPathFactory) -> Iterator[int]:
         port = free_port()
         proc = swarmd("foxglove", "--connect", endpoint, "--swarm", SWARM, "--port", str(port))
         try:
-            wait_port(port, 20.0)
+            wait_port(port, 20.0, proc)
             yield port
         finally:
             assert stop(proc) == 0

@@ -1,16 +1,18 @@
-"""`swarmd run` as a real process before its router exists: SIGTERM, and the real-time class."""
+"""`swarmd run`, `world`, `router`, `demo` as processes: start-up failures, SIGTERM, SCHED_RR."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
 
 import pytest
 
-from tests.backends import free_port
+from swarmd.daemon import free_port
 
 
 def _start(command: str, *flags: str) -> subprocess.Popen[bytes]:
@@ -80,3 +82,85 @@ def test_a_refused_realtime_class_is_a_one_line_error() -> None:
     assert node.returncode == 2
     lines = err.decode().strip().splitlines()
     assert len(lines) == 1 and "CAP_SYS_NICE" in lines[0]
+
+
+@pytest.mark.parametrize("command", ["router", "run", "world"])
+def test_an_endpoint_in_use_is_a_one_line_error(command: str) -> None:
+    """Another process holds the port to listen on: exit 1 with zenoh's reason, no traceback."""
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        # The world has no --listen flag: its environment overrides say the same.
+        env = dict(os.environ, SWARMD_ZENOH__MODE="peer", SWARMD_ZENOH__LISTEN=f'["{endpoint}"]')
+        if command == "router":
+            env = dict(os.environ)
+        args = {"router": ["--listen", endpoint], "run": ["--address", "1"], "world": []}[command]
+        proc = subprocess.run([sys.executable, "-m", "swarmd", command, *args],
+                              capture_output=True, timeout=30, env=env)  # fmt: skip
+    lines = proc.stderr.decode().strip().splitlines()
+    assert proc.returncode == 1, lines
+    assert len(lines) == 1, lines
+    assert "cannot open the zenoh session: " in lines[0]
+    assert "Address already in use" in lines[0] and ".rs:" not in lines[0]
+
+
+def test_the_demo_stops_at_once_when_its_router_cannot_listen() -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        started = time.monotonic()
+        demo = subprocess.Popen([sys.executable, "-m", "swarmd", "demo", "--nodes", "2",
+                                 "--duration", "30", "--listen", endpoint],
+                                stdout=subprocess.PIPE, start_new_session=True)  # fmt: skip
+        try:
+            stdout, _ = demo.communicate(timeout=60)
+        finally:  # the demo's world and nodes too, whatever happened
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(demo.pid, signal.SIGKILL)
+        took = time.monotonic() - started
+    out = stdout.decode()
+    assert demo.returncode == 1, out
+    assert f"'swarmd router --listen {endpoint}' stopped early" in out
+    assert "cannot open the zenoh session" in out and "Address already in use" in out
+    assert took < 20  # not the 60 s wait for nodes that would never come up
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            with contextlib.suppress(OSError), open(f"/proc/{entry}/stat") as f:
+                if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                    kids.append(int(entry))
+    return kids
+
+
+def test_a_killed_demo_takes_its_router_world_and_nodes_with_it() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    demo = subprocess.Popen([sys.executable, "-m", "swarmd", "demo", "--nodes", "2",
+                             "--duration", "60", "--listen", endpoint],
+                            stdout=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 20
+        while len(kids := _children(demo.pid)) < 4 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert len(kids) == 4  # router, world, two nodes
+        demo.kill()
+        demo.wait()
+        deadline = time.monotonic() + 15
+        alive = kids
+        while alive and time.monotonic() < deadline:
+            time.sleep(0.2)
+            alive = [k for k in kids if os.path.exists(f"/proc/{k}") and not _zombie(k)]
+        assert not alive
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(demo.pid, signal.SIGKILL)
+
+
+def _zombie(pid: int) -> bool:
+    with contextlib.suppress(OSError), open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    return True

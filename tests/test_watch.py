@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import io
-import socket
 from collections.abc import Iterator
 from typing import Any, Literal
 
@@ -13,6 +12,7 @@ import zenoh
 
 from swarmd import api
 from swarmd.config import ZenohSection, zenoh_config
+from swarmd.daemon import free_port
 from swarmd.watch import CLEAR_HOME, WatchState, apply, render, run_watch, watch
 
 SWARM = "wt"
@@ -145,16 +145,9 @@ def test_truth_without_the_pair_leaves_error_empty() -> None:
 # --------------------------------------------------------------------------- live, over zenoh
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
 @pytest.fixture(scope="module")
 def router() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     section = ZenohSection(mode="router", connect=[], listen=[endpoint])
     session: Any = zenoh.open(zenoh_config(section))
     yield endpoint

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -23,17 +22,12 @@ import pytest
 import zenoh
 
 from swarmd.config import TlsSection, ZenohSection, zenoh_config
+from swarmd.daemon import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SWARM = "sec"
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def make_certificates(d: Path) -> tuple[Path, Path, Path]:

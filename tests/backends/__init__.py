@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager, suppress
@@ -22,17 +21,10 @@ from swarmd.api import key
 from swarmd.backends.base import BackendEvent, BackendState, StateChanged
 from swarmd.backends.zenoh_medium import ZenohMediumBackend
 from swarmd.config import WorldConfig, ZenohSection, zenoh_config
+from swarmd.daemon import free_port
 from swarmd.world import World
 
 _E = TypeVar("_E")
-
-
-def free_port() -> int:
-    """A TCP port nobody listens on right now (bind to port 0, read it, release it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def client_section(endpoint: str) -> ZenohSection:
