@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import math
 import random
 import threading
@@ -76,7 +77,7 @@ from swarmd.mac import wire
 from swarmd.mac.auth import AuthError, Keyring, Verifier, seal
 from swarmd.mac.dstwr import TS_MASK
 from swarmd.mac.events import DistanceMeasured
-from swarmd.mac.ranging import SwarmRanging
+from swarmd.mac.ranging import Selection, SwarmRanging
 from swarmd.mac.schedule import PeriodKind
 from swarmd.mac.tdma import slots_of
 from swarmd.node_estimation import NodeEstimation
@@ -93,6 +94,8 @@ _LATE_TICKS: Final = round(LATE_TX_S * TICKS_PER_S)
 #: A delayed TX is "at its time" when on air within this of the instant asked for: the
 #: DW3000 schedules in units of 512 ticks (8 ns), ignoring the low 9 bits of the time.
 _AT_TIME_TICKS: Final = 512
+
+log = logging.getLogger("swarmd.node")
 
 
 def _slots(mask: int) -> list[int]:
@@ -295,6 +298,7 @@ class Node:
         #: frame on air brings it a fresh stamp.
         self._tdma_soft = True
         self.tx_failed: dict[str, int] = {}
+        self._warned_left_out = False
         self._lag_max = 0.0
         self._started_mono = 0.0
         #: RX-to-publish latencies: arrival at the host to the return of the range put.
@@ -729,6 +733,7 @@ class Node:
         )
 
     def _publish_periodic(self, now: float) -> None:
+        self._warn_left_out()
         publisher = self._publisher
         if publisher is None:
             return
@@ -745,6 +750,20 @@ class Node:
         )
         publisher.put("health", self.health(now))
         self._lag_max = 0.0
+
+    def _warn_left_out(self) -> None:
+        """Once: peers that never get a body unit (address order, more than ``max_units``)."""
+        left_out = self.core.counters.left_out
+        if self._warned_left_out or not left_out:
+            return
+        if self.core.config.selection is Selection.ADDRESS:
+            self._warned_left_out = True
+            log.warning(
+                "node %d: %d neighbours get no body unit in our messages (%d fit, in "
+                "address order), so they compute no distance to us; set "
+                'ranging.selection = "bus-boarding" to report to every neighbour in turn',
+                self.address, left_out, self.core.config.max_units,
+            )  # fmt: skip
 
     def status(self) -> StatusPayload:
         loop = self._loop
@@ -775,6 +794,8 @@ class Node:
                 # Computed distances withheld, by reason (docs/reliability.md, the clock check).
                 "distances_refused": {"clock-check": self.core.clock_refused},
                 "neighbors": self.core.neighbor_count,
+                # Neighbours the last message had no body unit for (ranging.max_units).
+                "neighbors_left_out": self.core.counters.left_out,
                 "rx_to_publish_window_s": hist.window_s,
                 "rx_to_publish_p50_ms": ms(0.50),
                 "rx_to_publish_p99_ms": ms(0.99),

@@ -159,7 +159,9 @@ def swarm() -> Iterator[Swarm]:
         sw.spawn_world()
         for addr in NODES:
             sw.spawn_node(addr)
-        assert sw.wait(lambda: all(sw.alive.get(str(a)) for a in NODES), timeout=30), sw.alive
+        # Every node and the world (whose start-up is the slowest) are up.
+        up = [*map(str, NODES), "world"]
+        assert sw.wait(lambda: all(sw.alive.get(name) for name in up), timeout=30), sw.alive
         yield sw
     finally:
         shut_down(sw.procs.values(), subs, session)

@@ -248,3 +248,26 @@ def test_histogram_window_slides_and_quantiles_are_bin_edges() -> None:
     with pytest.raises(ValueError):
         LatencyHistogram(bin_s=0.0)
     assert math.isclose(h.window_s, 3.0)
+
+
+@pytest.mark.parametrize("selection", ["address", "bus-boarding"])
+def test_neighbours_left_out_in_address_order_are_warned_of_once(
+    selection: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    ranging = {"max_units": 2, "selection": selection}
+    config = NodeConfig.model_validate({"swarm": "t", "node": {"address": 1}, "ranging": ranging})
+    node = Node(config, session=_Session(), backend=_Radio(SwarmRanging(2), queue_wait_s=0.0))
+    for addr in (2, 3, 4, 5):
+        node.core.receive(SwarmRanging(addr).build_message(0.0), rx_ts=addr, now=0.0)
+    node.core.build_message(0.1)
+    with caplog.at_level("WARNING", logger="swarmd.node"):
+        node._publish_periodic(0.1)
+        node._publish_periodic(1.1)
+    assert node.status().counters["neighbors_left_out"] == 2
+    warnings = [r.getMessage() for r in caplog.records]
+    if selection == "address":
+        assert len(warnings) == 1
+        assert "node 1: 2 neighbours get no body unit" in warnings[0]
+        assert 'ranging.selection = "bus-boarding"' in warnings[0]
+    else:
+        assert warnings == []  # they are taken in turn

@@ -180,6 +180,10 @@ class _Counters:
     tx_out_of_order: int = 0
     #: Distances the clock check refused with neighbours whose table is gone.
     clock_refused_retired: int = 0
+    #: Neighbours the last message had no body unit left for (``max_units`` reached). In
+    #: address order these are always the same peers, which then never compute a
+    #: distance to us; bus boarding takes them in turn.
+    left_out: int = 0
 
 
 class SwarmRanging:
@@ -280,13 +284,16 @@ class SwarmRanging:
             order: Iterable[NeighborTable] = sorted(tables.values(), key=_urgency)
         else:
             order = map(tables.__getitem__, self._addresses)  # lazy: stops at the limit
+        considered = 0
         for table in order:
             if len(units) >= limit:
                 break
+            considered += 1
             unit = table.report()
             if unit is not None:
                 units.append(unit)
                 table.on_tx(now)
+        self.counters.left_out = len(tables) - considered
         if self.config.tx_event_all_tables:
             reported = {u.addr for u in units}
             for table in tables.values():

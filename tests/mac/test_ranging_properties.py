@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from swarmd.mac.dstwr import METRES_PER_TICK
 from swarmd.mac.events import RangingKind
-from swarmd.mac.ranging import ProtocolName, RangingConfig
+from swarmd.mac.ranging import ProtocolName, RangingConfig, Selection, SwarmRanging
 from tests.mac.harness import Swarm
 
 
@@ -132,3 +132,26 @@ def test_adaptive_period_follows_seed002_eq6_and_eq8() -> None:
     assert by_peer[2] == pytest.approx(expected[2], rel=0.15)
     assert by_peer[3] == pytest.approx(min(expected[3], 0.5), rel=0.15)
     assert node.period(0.1) == pytest.approx(min(by_peer.values()))
+
+
+@pytest.mark.parametrize("selection", list(Selection))
+def test_neighbours_beyond_the_unit_limit_are_counted_and_bus_boarding_takes_turns(
+    selection: Selection,
+) -> None:
+    """Five neighbours, three body units: two are left out of every message."""
+    core = SwarmRanging(1, RangingConfig(max_units=3, selection=selection))
+    now = 0.0
+    for addr in range(2, 7):
+        core.receive(SwarmRanging(addr).build_message(now), rx_ts=1000 * addr, now=now)
+    assert core.counters.left_out == 0  # nothing built yet
+    reported: list[set[int]] = []
+    for _ in range(4):
+        now += 0.05
+        msg = core.build_message(now)
+        core.tx_done(msg.seq, round(now * 1e6), now)
+        reported.append({unit.addr for unit in msg.units})
+        assert len(msg.units) == 3 and core.counters.left_out == 2
+    if selection is Selection.ADDRESS:  # always the lowest three: 5 and 6 never hear of us
+        assert all(r == {2, 3, 4} for r in reported)
+    else:
+        assert set().union(*reported) == {2, 3, 4, 5, 6}
