@@ -203,7 +203,6 @@ def node_addresses(text: str) -> list[int]:
 
 
 def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
-
     from swarmd.backends.base import load_backend
     from swarmd.config import NodeConfig
     from swarmd.daemon import check_shared_process, enter_realtime, run_nodes
@@ -231,7 +230,6 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
-
     from swarmd.config import WorldConfig
     from swarmd.world import run_world
 
@@ -252,7 +250,6 @@ def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_router(args: argparse.Namespace, out: TextIO) -> int:
-
     from swarmd.config import RouterConfig
     from swarmd.daemon import run_router
 
@@ -261,7 +258,6 @@ def cmd_router(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_watch(args: argparse.Namespace, out: TextIO) -> int:
-
     from swarmd.watch import run_watch
 
     if args.refresh <= 0:

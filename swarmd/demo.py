@@ -134,16 +134,15 @@ def run_live_demo(
     samples: dict[tuple[int, int], list[tuple[float, float]]] = {}
     truth: dict[str, tuple[float, float, float]] = {}
     # The router's stderr, and everybody else's (files: a pipe nobody reads fills up).
-    with tempfile.TemporaryFile() as router_log, tempfile.TemporaryFile() as log:
-        logs = (router_log, log)
+    with tempfile.TemporaryFile() as router_log, tempfile.TemporaryFile() as others_log:
         procs: list[subprocess.Popen[bytes]] = []
         try:
-            procs.append(_spawn(["router", "--listen", endpoint], logs[0]))
+            procs.append(_spawn(["router", "--listen", endpoint], router_log))
             world = ["world", "--swarm", swarm, "--nodes", str(nodes), "--connect", endpoint]
-            procs.append(_spawn(world, logs[1]))
+            procs.append(_spawn(world, others_log))
             for addr in range(1, nodes + 1):
                 node = ["run", "--address", str(addr), "--swarm", swarm, "--connect", endpoint]
-                procs.append(_spawn(node, logs[1]))
+                procs.append(_spawn(node, others_log))
             out.write(
                 f"swarmd demo: router on {endpoint}, world and {nodes} nodes in swarm {swarm!r}, "
                 f"ranging for {duration_s:g} s once all are up\n"
@@ -166,7 +165,7 @@ def run_live_demo(
         for proc in failed:
             out.write(f"{_command(proc)!r} exited with {proc.returncode}\n")
         if failed:
-            for log in logs:
+            for log in (router_log, others_log):
                 if tail := _tail(log):
                     out.write(tail + "\n")
     _summarise(samples, truth, out)
