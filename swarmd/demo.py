@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import signal
+import socket
 import statistics
 import subprocess
 import sys
@@ -76,14 +78,50 @@ def run_offline_demo(*, nodes: int, duration_s: float, seed: int, out: TextIO) -
 # -- the live demo: router + world + N nodes as real processes ------------------------------------
 
 
-def _spawn(args: list[str], stderr: IO[bytes]) -> subprocess.Popen[bytes]:
+def _spawn(
+    args: list[str], stderr: IO[bytes], env: dict[str, str] | None = None
+) -> subprocess.Popen[bytes]:
     """``swarmd ARGS`` as a child, its stderr to a file (a pipe nobody reads would fill up)."""
     return subprocess.Popen(
         [sys.executable, "-m", "swarmd", *args],
         stdout=subprocess.DEVNULL,
         stderr=stderr,
+        env=env,
         preexec_fn=_death_signal(),
     )
+
+
+def _spawn_router(
+    endpoint: str, stderr: IO[bytes], procs: list[subprocess.Popen[bytes]], timeout_s: float = 30.0
+) -> None:
+    """Start the router and return once it listens; RuntimeError if it exits first.
+
+    The router says it is ready as it says it to systemd (READY=1 on
+    ``$NOTIFY_SOCKET``), here to a socket of ours. Until then nothing else starts:
+    on an endpoint another router holds, a world and nodes started at once would
+    join that other router's swarm.
+    """
+    with (
+        tempfile.TemporaryDirectory() as folder,
+        socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as notify,
+    ):
+        path = os.path.join(folder, "notify")
+        notify.bind(path)
+        notify.settimeout(0.2)
+        router = _spawn(
+            ["router", "--listen", endpoint], stderr, dict(os.environ, NOTIFY_SOCKET=path)
+        )
+        procs.append(router)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                if b"READY=1" in notify.recv(4096).split(b"\n"):
+                    return
+            except TimeoutError:
+                pass
+            if router.poll() is not None:
+                raise RuntimeError(f"{_command(router)!r} stopped early, so the demo did")
+        raise RuntimeError(f"{_command(router)!r} was not listening after {timeout_s:g} s")
 
 
 def _death_signal() -> Callable[[], object] | None:
@@ -137,7 +175,7 @@ def run_live_demo(
     with tempfile.TemporaryFile() as router_log, tempfile.TemporaryFile() as others_log:
         procs: list[subprocess.Popen[bytes]] = []
         try:
-            procs.append(_spawn(["router", "--listen", endpoint], router_log))
+            _spawn_router(endpoint, router_log, procs)
             world = ["world", "--swarm", swarm, "--nodes", str(nodes), "--connect", endpoint]
             procs.append(_spawn(world, others_log))
             for addr in range(1, nodes + 1):

@@ -9,10 +9,12 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
 from swarmd.daemon import free_port
+from tests.demo_swarm import wait_port
 
 
 def _start(command: str, *flags: str) -> subprocess.Popen[bytes]:
@@ -105,26 +107,44 @@ def test_an_endpoint_in_use_is_a_one_line_error(command: str) -> None:
     assert "Address already in use" in lines[0] and ".rs:" not in lines[0]
 
 
-def test_the_demo_stops_at_once_when_its_router_cannot_listen() -> None:
-    with socket.socket() as taken:
-        taken.bind(("127.0.0.1", 0))
-        taken.listen()
-        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+def _demo(endpoint: str, nodes: int, duration_s: float, tmp: Path) -> subprocess.Popen[bytes]:
+    return subprocess.Popen([sys.executable, "-m", "swarmd", "demo", "--nodes", str(nodes),
+                             "--duration", str(duration_s), "--listen", endpoint,
+                             "--plot", str(tmp / f"demo-{nodes}.png")],
+                            stdout=subprocess.PIPE, start_new_session=True)  # fmt: skip
+
+
+def _finish(demo: subprocess.Popen[bytes], timeout: float) -> str:
+    try:
+        stdout, _ = demo.communicate(timeout=timeout)
+    finally:  # the demo's router, world and nodes too, whatever happened
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(demo.pid, signal.SIGKILL)
+    return stdout.decode()
+
+
+def test_a_second_demo_on_a_taken_endpoint_stops_at_once_and_leaves_the_first_alone(
+    tmp_path: Path,
+) -> None:
+    """Two `make demo` at once: the second's router cannot listen, so nothing else of it
+    starts (its world would join the first demo's router and publish other truth)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    first = _demo(endpoint, 3, 10.0, tmp_path)
+    try:
+        wait_port(int(endpoint.rsplit(":", 1)[1]), 30.0, first)
         started = time.monotonic()
-        demo = subprocess.Popen([sys.executable, "-m", "swarmd", "demo", "--nodes", "2",
-                                 "--duration", "30", "--listen", endpoint],
-                                stdout=subprocess.PIPE, start_new_session=True)  # fmt: skip
-        try:
-            stdout, _ = demo.communicate(timeout=60)
-        finally:  # the demo's world and nodes too, whatever happened
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(demo.pid, signal.SIGKILL)
+        out = _finish(_demo(endpoint, 2, 30.0, tmp_path), 60.0)
         took = time.monotonic() - started
-    out = stdout.decode()
-    assert demo.returncode == 1, out
-    assert f"'swarmd router --listen {endpoint}' stopped early" in out
-    assert "cannot open the zenoh session" in out and "Address already in use" in out
-    assert took < 20  # not the 60 s wait for nodes that would never come up
+        assert f"'swarmd router --listen {endpoint}' stopped early" in out, out
+        assert "cannot open the zenoh session" in out and "Address already in use" in out
+        assert "all pairs:" not in out  # it reported nobody's distances
+        assert took < 20  # not the 60 s wait for nodes that never come up
+    finally:
+        first_out = _finish(first, 60.0)
+    assert first.returncode == 0, first_out
+    # The first demo's distances are its own world's: centimetres off its truth.
+    mae_cm = float(first_out.split("MAE ")[-1].split(" cm")[0])
+    assert mae_cm < 10.0, first_out
 
 
 def _children(pid: int) -> list[int]:
