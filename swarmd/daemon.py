@@ -13,14 +13,18 @@ import contextlib
 import re
 import signal
 import socket
+import sys
 import threading
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 from swarmd.backends.base import load_backend
-from swarmd.config import NodeConfig, RouterConfig, zenoh_config
+from swarmd.config import NodeConfig, RouterConfig, ZenohSection, zenoh_config
 
 _T = TypeVar("_T")
+
+#: A process still waiting for its router after this long says so (``open_session``), s.
+WAITING_NOTE_S = 2.0
 
 _ports_handed_out: set[int] = set()
 
@@ -127,30 +131,44 @@ def in_daemon_thread(fn: Callable[..., _T], *args: Any) -> asyncio.Future[_T]:
     return fut
 
 
-async def open_session(config: Any, stop: asyncio.Event | None = None) -> Any:
+async def open_session(
+    section: ZenohSection, stop: asyncio.Event | None = None, *, announce: str | None = None
+) -> Any:
     """A zenoh session, opened off the loop; None if ``stop`` is set before it opens.
 
     Opening waits for the configured routers, forever in client mode: a process
     waiting for its router must still stop at SIGTERM (a session that opens later
-    is closed by its thread). Raises :class:`SessionError` when zenoh refuses to
-    open (an endpoint taken by another process, unreadable TLS files).
+    is closed by its thread). With ``announce`` (the program's name), a wait of
+    more than :data:`WAITING_NOTE_S` is said on stderr, so that a terminal does
+    not just stay blank. Raises :class:`SessionError` when zenoh refuses to open
+    (an endpoint taken by another process, unreadable TLS files).
     """
     import zenoh
 
-    opening: asyncio.Future[Any] = in_daemon_thread(zenoh.open, config)
-    if stop is not None:
-        stopping: asyncio.Future[Any] = asyncio.ensure_future(stop.wait())
-        try:
-            await asyncio.wait({opening, stopping}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            stopping.cancel()
-        if not opening.done():
-            opening.cancel()
-            return None
+    opening: asyncio.Future[Any] = in_daemon_thread(zenoh.open, zenoh_config(section))
+    note = None
+    if announce is not None and section.mode == "client" and section.connect:
+        line = f"{announce}: waiting for a zenoh router at {', '.join(section.connect)}"
+        note = asyncio.get_running_loop().call_later(
+            WAITING_NOTE_S, lambda: print(line, file=sys.stderr, flush=True)
+        )
     try:
-        return await opening
-    except zenoh.ZError as exc:
-        raise SessionError(f"cannot open the zenoh session: {_zenoh_reason(exc)}") from None
+        if stop is not None:
+            stopping: asyncio.Future[Any] = asyncio.ensure_future(stop.wait())
+            try:
+                await asyncio.wait({opening, stopping}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                stopping.cancel()
+            if not opening.done():
+                opening.cancel()
+                return None
+        try:
+            return await opening
+        except zenoh.ZError as exc:
+            raise SessionError(f"cannot open the zenoh session: {_zenoh_reason(exc)}") from None
+    finally:
+        if note is not None:
+            note.cancel()
 
 
 async def close_session(session: Any) -> None:
@@ -181,7 +199,7 @@ async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = 
     stop = stop or asyncio.Event()
     install_stop_handlers(stop)
     notifier = Notifier()
-    session = await open_session(zenoh_config(configs[0].zenoh), stop)
+    session = await open_session(configs[0].zenoh, stop, announce="swarmd run")
     if session is None:  # stopped while waiting for a router
         notifier.stopping()
         return 0
@@ -274,7 +292,7 @@ async def run_router(config: RouterConfig, stop: asyncio.Event | None = None) ->
     stop = stop or asyncio.Event()
     install_stop_handlers(stop)
     notifier = Notifier()
-    session = await open_session(zenoh_config(config.zenoh), stop)
+    session = await open_session(config.zenoh, stop)
     if session is None:
         notifier.stopping()
         return 0

@@ -151,6 +151,20 @@ def _tail(log: IO[bytes], size: int = 400) -> str:
     return log.read().decode(errors="replace")[-size:].strip()
 
 
+def _stop(procs: list[subprocess.Popen[bytes]], timeout_s: float = 10.0) -> None:
+    """SIGTERM, then SIGKILL whatever has not exited ``timeout_s`` later."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    for proc in procs:
+        try:
+            proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 async def _first_exit(procs: list[subprocess.Popen[bytes]]) -> subprocess.Popen[bytes]:
     """The first of ``procs`` to exit (polled: they are not asyncio's children)."""
     import asyncio
@@ -190,15 +204,9 @@ def run_live_demo(
             asyncio.run(_collect(endpoint, swarm, nodes, duration_s, samples, truth, procs))
         except RuntimeError as exc:
             out.write(f"swarmd demo: {exc}\n")
-        finally:
-            for proc in reversed(procs):
-                if proc.poll() is None:
-                    proc.send_signal(signal.SIGTERM)
-            for proc in procs:
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+        finally:  # the world and nodes first, while their router still carries their goodbyes
+            _stop(procs[1:])
+            _stop(procs[:1])
         failed = [p for p in procs if p.returncode not in (0, -signal.SIGTERM)]
         for proc in failed:
             out.write(f"{_command(proc)!r} exited with {proc.returncode}\n")
@@ -228,13 +236,13 @@ async def _collect(
     """
     import asyncio
 
-    from swarmd.config import ZenohSection, zenoh_config
+    from swarmd.config import ZenohSection
     from swarmd.daemon import close_session, open_session
 
     exited = asyncio.ensure_future(_first_exit(procs))
     gone = asyncio.Event()
     exited.add_done_callback(lambda _: gone.set())
-    session = await open_session(zenoh_config(ZenohSection(connect=[endpoint])), gone)
+    session = await open_session(ZenohSection(connect=[endpoint]), gone)
     if session is None:
         raise RuntimeError(f"{_command(exited.result())!r} stopped early, so the demo did")
     loop = asyncio.get_running_loop()
@@ -299,6 +307,8 @@ def _summarise(
     truth: dict[str, tuple[float, float, float]],
     out: TextIO,
 ) -> None:
+    if not samples:
+        return
     header = (
         f"{'pair':>7} {'truth m':>8} {'mean m':>8} {'MAE cm':>7} {'distances':>9} {'rate Hz':>8}"
     )

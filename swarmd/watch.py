@@ -318,11 +318,11 @@ async def run_watch(
     extra: dict[str, Any] | None = None,
 ) -> int:
     """Open a client session to ``connect`` (waiting for a router), :func:`watch`, close."""
-    from swarmd.config import ZenohSection, zenoh_config
+    from swarmd.config import ZenohSection
     from swarmd.daemon import close_session, open_session
 
     section = ZenohSection(mode="client", connect=connect, extra=extra or {})
-    session = await open_session(zenoh_config(section))
+    session = await open_session(section, announce="swarmd watch")
     try:
         return await watch(session, swarm, out=out, refresh_s=refresh_s, once_after_s=once_after_s)
     finally:

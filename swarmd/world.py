@@ -103,7 +103,7 @@ from swarmd.backends.medium_wire import (
     encode_odometry,
 )
 from swarmd.backends.zenoh_medium import direct_callback, medium_publisher_options
-from swarmd.config import DronesSection, WorldConfig, zenoh_config
+from swarmd.config import DronesSection, WorldConfig
 from swarmd.daemon import open_session
 from swarmd.mac.dstwr import SPEED_OF_LIGHT, TS_MASK
 from swarmd.sim.clock import NodeClock
@@ -269,7 +269,7 @@ class World:
             raise RuntimeError("world already started")
         loop = self._loop = asyncio.get_running_loop()
         self._t0 = time.monotonic()
-        self._session = await open_session(zenoh_config(self.config.zenoh))
+        self._session = await open_session(self.config.zenoh, announce="swarmd world")
         swarm = self.config.swarm
         call = loop.call_soon_threadsafe
         on_tx = self._on_tx_sample

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from swarmd.daemon import free_port
+from swarmd.daemon import WAITING_NOTE_S, free_port
 from tests.demo_swarm import wait_port
 
 
@@ -34,16 +34,18 @@ def _threads(pid: int) -> list[int]:
     return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
 
 
-def test_a_node_waiting_for_its_router_stops_at_sigterm() -> None:
+def test_a_node_waiting_for_its_router_says_so_and_stops_at_sigterm() -> None:
     node = _start_node()
     try:
-        time.sleep(1.5)  # well into the wait for the router
+        time.sleep(WAITING_NOTE_S + 1.0)  # well into the wait for the router
         assert node.poll() is None
         node.send_signal(signal.SIGTERM)
         assert node.wait(timeout=5) == 0
     finally:
         node.kill()
-        node.communicate()
+        _, err = node.communicate()
+    endpoint = node.args[node.args.index("--connect") + 1]  # type: ignore[union-attr]
+    assert err.decode().splitlines() == [f"swarmd run: waiting for a zenoh router at {endpoint}"]
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_RR needs root (CI runs as root)")

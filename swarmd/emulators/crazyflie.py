@@ -687,9 +687,9 @@ async def run_fake_crazyflie(
     else:
         from swarmd.api import world_key
         from swarmd.backends.zenoh_medium import ZenohMediumBackend
-        from swarmd.config import ZenohSection, zenoh_config
+        from swarmd.config import ZenohSection
 
-        session = await open_session(zenoh_config(ZenohSection(mode="client", connect=connect)))
+        session = await open_session(ZenohSection(mode="client", connect=connect))
         radio = ZenohMediumBackend({}, swarm=swarm, address=address, session=session)
     fake = FakeCrazyflie(radio, address=address, port=port, onboard=onboard,
                          faults=Faults(drop=drop), rng=random.Random(seed))  # fmt: skip

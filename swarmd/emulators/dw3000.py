@@ -515,9 +515,9 @@ async def run_emulator(
             return LoopbackRadio()
     else:
         from swarmd.backends.zenoh_medium import ZenohMediumBackend
-        from swarmd.config import ZenohSection, zenoh_config
+        from swarmd.config import ZenohSection
 
-        session = await open_session(zenoh_config(ZenohSection(mode="client", connect=connect)))
+        session = await open_session(ZenohSection(mode="client", connect=connect))
 
         def factory(address: int) -> Backend:
             return ZenohMediumBackend({}, swarm=swarm, address=address, session=session)
