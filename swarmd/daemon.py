@@ -131,6 +131,11 @@ def in_daemon_thread(fn: Callable[..., _T], *args: Any) -> asyncio.Future[_T]:
     return fut
 
 
+def waiting_line(program: str, endpoints: Sequence[str]) -> str:
+    """What a process still waiting for its router after :data:`WAITING_NOTE_S` says."""
+    return f"{program}: waiting for a zenoh router at {', '.join(endpoints)}"
+
+
 async def open_session(
     section: ZenohSection, stop: asyncio.Event | None = None, *, announce: str | None = None
 ) -> Any:
@@ -148,7 +153,7 @@ async def open_session(
     opening: asyncio.Future[Any] = in_daemon_thread(zenoh.open, zenoh_config(section))
     note = None
     if announce is not None and section.mode == "client" and section.connect:
-        line = f"{announce}: waiting for a zenoh router at {', '.join(section.connect)}"
+        line = waiting_line(announce, section.connect)
         note = asyncio.get_running_loop().call_later(
             WAITING_NOTE_S, lambda: print(line, file=sys.stderr, flush=True)
         )

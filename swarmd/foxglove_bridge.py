@@ -282,7 +282,8 @@ def run_bridge(
         out.flush()
 
     try:
-        observe(connect, swarm, inbox.put, duration_s=duration_s, extra=extra, on_ready=ready)
+        observe(connect, swarm, inbox.put, duration_s=duration_s, extra=extra, on_ready=ready,
+                announce="swarmd foxglove")  # fmt: skip
     finally:
         inbox.put(None)
         thread.join(timeout=5.0)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import math
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -119,13 +120,16 @@ def observe(
     duration_s: float | None = None,
     extra: Mapping[str, Any] | None = None,
     on_ready: Callable[[], None] | None = None,
+    announce: str | None = None,
 ) -> float:
     """Feed a swarm's samples to ``sink`` until SIGINT/SIGTERM or ``duration_s``; seconds observed.
 
     The session opens on a daemon thread (it waits for a router), so a signal also
-    ends the wait for one. On the way out the subscribers are undeclared before the
-    session closes, and the previous signal handlers come back. Call from the main
-    thread (signal handlers can only be set there).
+    ends the wait for one; with ``announce`` (the program's name) a long wait is
+    said on stderr, as :func:`swarmd.daemon.open_session` does. On the way out the
+    subscribers are undeclared before the session closes, and the previous signal
+    handlers come back. Call from the main thread (signal handlers can only be set
+    there).
     """
     stop = threading.Event()
 
@@ -147,8 +151,14 @@ def observe(
     started = time.monotonic()
     try:
         opener.start()
+        from swarmd.daemon import WAITING_NOTE_S, waiting_line
+
+        note_at = started + WAITING_NOTE_S if announce is not None else math.inf
         while not stop.is_set() and opener.is_alive():
             stop.wait(0.05)
+            if time.monotonic() > note_at:
+                note_at = math.inf
+                print(waiting_line(str(announce), connect), file=sys.stderr, flush=True)
         if failed:
             raise failed[0]
         if not session:

@@ -268,7 +268,7 @@ def run_record(
     try:
         seconds = observe(connect, swarm, recorder.submit, extra_keys=record_keys(swarm, frames),
                           liveliness=False, duration_s=duration_s, extra=extra,
-                          on_ready=ready)  # fmt: skip
+                          on_ready=ready, announce="swarmd record")  # fmt: skip
     finally:
         stats = recorder.close()
     total = sum(stats.messages.values())

@@ -186,3 +186,25 @@ def _zombie(pid: int) -> bool:
     with contextlib.suppress(OSError), open(f"/proc/{pid}/stat") as f:
         return f.read().rsplit(")", 1)[1].split()[0] == "Z"
     return True
+
+
+@pytest.mark.parametrize(
+    "command",
+    [["world"], ["watch"], ["record", "--out", "{tmp}/r.mcap"], ["foxglove", "--port", "0"]],
+)
+def test_a_client_waiting_for_its_router_says_so_and_stops_at_sigint(
+    command: list[str], tmp_path: Path
+) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody listens there
+    args = [a.format(tmp=tmp_path) for a in command]
+    proc = subprocess.Popen([sys.executable, "-m", "swarmd", *args, "--connect", endpoint],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        time.sleep(WAITING_NOTE_S + 1.0)
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=5)
+    finally:
+        proc.kill()
+        _, err = proc.communicate()
+    assert f"swarmd {args[0]}: waiting for a zenoh router at {endpoint}" in err.decode()
