@@ -271,6 +271,12 @@ class World:
         self._t0 = time.monotonic()
         self._session = await open_session(self.config.zenoh, announce="swarmd world")
         swarm = self.config.swarm
+        if await asyncio.to_thread(_world_alive, self._session, swarm):
+            # Two worlds would both answer every TX request: doubled frames, two truths.
+            raise RuntimeError(
+                f"another world serves swarm {swarm!r} (its token "
+                f"{world_key(swarm, 'alive')} is up): stop it first"
+            )
         call = loop.call_soon_threadsafe
         on_tx = self._on_tx_sample
         on_alive = self._on_alive_sample
@@ -826,6 +832,12 @@ def _parse_address(chunk: str) -> int | None:
         return None
     addr = int(chunk)
     return addr if 1 <= addr <= 254 else None
+
+
+def _world_alive(session: Any, swarm: str) -> bool:
+    """Whether a world's liveliness token for ``swarm`` is up (a blocking zenoh query)."""
+    replies = session.liveliness().get(world_key(swarm, "alive"), timeout=2.0)
+    return any(reply.ok is not None for reply in replies)
 
 
 def _undeclare_and_close(session: Any, entities: list[Any]) -> None:

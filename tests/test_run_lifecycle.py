@@ -208,3 +208,31 @@ def test_a_client_waiting_for_its_router_says_so_and_stops_at_sigint(
         proc.kill()
         _, err = proc.communicate()
     assert f"swarmd {args[0]}: waiting for a zenoh router at {endpoint}" in err.decode()
+
+
+def test_a_second_world_of_one_swarm_refuses_to_start() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def swarmd(*args: str) -> subprocess.Popen[bytes]:
+        return subprocess.Popen([sys.executable, "-m", "swarmd", *args],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+
+    router = swarmd("router", "--listen", endpoint)
+    world = swarmd("world", "--swarm", "w", "--connect", endpoint)
+    try:
+        wait_port(int(endpoint.rsplit(":", 1)[1]), 20.0, router)
+        time.sleep(2.0)  # the first world is up and its token declared
+        assert world.poll() is None
+        second = swarmd("world", "--swarm", "w", "--connect", endpoint)
+        try:
+            _, err = second.communicate(timeout=30)
+        finally:
+            second.kill()
+        lines = err.decode().strip().splitlines()
+        assert second.returncode == 1 and len(lines) == 1, lines
+        assert "another world serves swarm 'w'" in lines[0]
+        assert world.poll() is None  # the first one goes on
+    finally:
+        for proc in (world, router):
+            proc.kill()
+            proc.communicate()
