@@ -419,8 +419,8 @@ def cmd_schemas(args: argparse.Namespace, out: TextIO) -> int:
 def cmd_demo(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.demo import run_live_demo, run_offline_demo
 
-    if args.nodes < 2 or args.duration <= 0:
-        raise InputError("--nodes must be >= 2 and --duration > 0")
+    if not 2 <= args.nodes <= 254 or args.duration <= 0:
+        raise InputError("--nodes must be 2..254 and --duration > 0")
     if args.offline:
         return run_offline_demo(nodes=args.nodes, duration_s=args.duration, seed=args.seed, out=out)
     plot = Path(args.plot) if args.plot else None

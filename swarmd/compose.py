@@ -19,6 +19,8 @@ import json
 import re
 from pathlib import Path
 
+from swarmd.mac.ranging import Selection
+
 _SWARM = re.compile(r"^[A-Za-z0-9_-]+$")
 # Left unquoted: no ":" (flow-context pitfalls, YAML 1.1 base-60 numbers), no leading "-".
 _PLAIN = re.compile(r"^[A-Za-z_][A-Za-z0-9_./-]*$")
@@ -109,12 +111,15 @@ def compose_file(
         {**client, "SWARMD_NODES": str(nodes), "SWARMD_ZENOH__CONNECT": connect},
         depends_on=["router"],
     )
+    node_env = {**client, "SWARMD_ZENOH__CONNECT": connect}
+    if (selection := Selection.for_swarm(nodes)) is not Selection.ADDRESS:
+        node_env["SWARMD_RANGING__SELECTION"] = selection.value  # more peers than a message holds
     for i in range(1, nodes + 1):
         lines += _service(
             f"node{i}",
             image,
             ["run"],
-            {"SWARMD_NODE__ADDRESS": str(i), **client, "SWARMD_ZENOH__CONNECT": connect},
+            {"SWARMD_NODE__ADDRESS": str(i), **node_env},
             depends_on=["router"],
         )
     return "\n".join(lines) + "\n"

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any, TextIO
 
-from swarmd.mac.ranging import RangingConfig
+from swarmd.mac.ranging import RangingConfig, Selection
 from swarmd.replay import Replay
 from swarmd.tracegen import TraceGenConfig, generate
 
@@ -192,9 +192,17 @@ def run_live_demo(
             _spawn_router(endpoint, router_log, procs)
             world = ["world", "--swarm", swarm, "--nodes", str(nodes), "--connect", endpoint]
             procs.append(_spawn(world, others_log))
+            node_env = None
+            if (selection := Selection.for_swarm(nodes)) is not Selection.ADDRESS:
+                # More peers than a message holds reports for: take them in turn.
+                node_env = dict(os.environ, SWARMD_RANGING__SELECTION=selection.value)
+                out.write(
+                    f"swarmd demo: with {nodes} nodes a message has no room for every peer; "
+                    f'ranging.selection = "{selection}" takes them in turn\n'
+                )
             for addr in range(1, nodes + 1):
                 node = ["run", "--address", str(addr), "--swarm", swarm, "--connect", endpoint]
-                procs.append(_spawn(node, others_log))
+                procs.append(_spawn(node, others_log, node_env))
             out.write(
                 f"swarmd demo: router on {endpoint}, world and {nodes} nodes in swarm {swarm!r}, "
                 f"ranging for {duration_s:g} s once all are up\n"

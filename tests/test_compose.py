@@ -95,6 +95,15 @@ def test_environment_is_what_the_config_loader_accepts() -> None:
     assert services["router"]["ports"] == ["7500:7500"]
 
 
+@pytest.mark.parametrize(("nodes", "selection"), [(25, "address"), (26, "bus-boarding")])
+def test_a_swarm_larger_than_a_message_takes_its_peers_in_turn(nodes: int, selection: str) -> None:
+    """From 26 nodes a node has more peers than a message's 24 reports: bus boarding."""
+    services = _services(compose_file(nodes))
+    for i in range(1, nodes + 1):
+        node = NodeConfig.model_validate(env_overrides(services[f"node{i}"]["environment"]))
+        assert node.ranging.selection == selection
+
+
 def test_deterministic_and_written(tmp_path: Path) -> None:
     assert compose_file(5) == compose_file(5)
     path = write_compose(tmp_path / "docker-compose.yml", 2, swarm="x")

@@ -67,6 +67,17 @@ class Selection(StrEnum):
     #: Seed 002 §III-E: most urgent next-expected-delivery time first.
     BUS_BOARDING = "bus-boarding"
 
+    @classmethod
+    def for_swarm(cls, nodes: int, max_units: int | None = None) -> Selection:
+        """Address order (the firmware's) while a node's peers all fit a message, else bus boarding.
+
+        In address order the peers beyond the ``max_units``-th (default: the
+        configuration's, 24) never get a report, so they never range with the node;
+        bus boarding takes every peer in turn.
+        """
+        limit = RangingConfig().max_units if max_units is None else max_units
+        return cls.ADDRESS if nodes - 1 <= limit else cls.BUS_BOARDING
+
 
 @dataclass(frozen=True, slots=True)
 class AdaptivePeriod:

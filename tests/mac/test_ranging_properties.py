@@ -155,3 +155,9 @@ def test_neighbours_beyond_the_unit_limit_are_counted_and_bus_boarding_takes_tur
         assert all(r == {2, 3, 4} for r in reported)
     else:
         assert set().union(*reported) == {2, 3, 4, 5, 6}
+
+
+def test_a_swarm_chooses_bus_boarding_once_its_peers_outnumber_the_units() -> None:
+    assert Selection.for_swarm(25) is Selection.ADDRESS  # 24 peers, 24 units
+    assert Selection.for_swarm(26) is Selection.BUS_BOARDING
+    assert Selection.for_swarm(9, max_units=7) is Selection.BUS_BOARDING
