@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import IO, Any, Final, TextIO
 
 from swarmd.daemon import free_port
+from swarmd.mac.ranging import Selection
 
 #: The bars of the issue: late transmissions (fraction) and RX-to-publish p99 (ms).
 MAX_LATE_FRACTION: Final = 0.01
@@ -185,12 +186,14 @@ class SwarmProcesses:
         path = os.environ.get("PYTHONPATH")
         self._env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(_ROOT), path])))
 
-    def spawn(self, name: str, *args: str) -> None:
+    def spawn(self, name: str, *args: str, env: dict[str, str] | None = None) -> None:
+        """``swarmd ARGS`` as ``name``; ``env`` adds to the environment (``SWARMD_*``)."""
         err = tempfile.TemporaryFile()  # noqa: SIM115 (closed in close())
         self._errs[name] = err
         self.procs[name] = subprocess.Popen(
             [sys.executable, "-m", "swarmd", *args],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, env=self._env,
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
+            env=self._env | (env or {}),
         )  # fmt: skip
 
     def cpu(self) -> dict[str, float]:
@@ -399,10 +402,12 @@ def bench_swarm(
         rt = ("--realtime", str(realtime)) if realtime is not None else ()
         procs.spawn("world", "world", "--swarm", swarm, "--nodes", str(nodes),
                     "--connect", endpoint, *rt)  # fmt: skip
+        # As `swarmd demo` and `compose` do: bus boarding once peers outnumber a message's units.
+        node_env = {"SWARMD_RANGING__SELECTION": str(Selection.for_swarm(nodes))}
         for k, group in enumerate(groups):
             addresses = str(group[0]) if len(group) == 1 else f"{group[0]}-{group[-1]}"
             procs.spawn(group_name(group), "run", "--address", addresses, "--swarm", swarm,
-                        "--connect", endpoints[k % routers], *rt)  # fmt: skip
+                        "--connect", endpoints[k % routers], *rt, env=node_env)  # fmt: skip
         wanted = {str(a) for a in range(1, nodes + 1)}
         deadline = time.monotonic() + (startup_timeout_s or 60.0 + 2.0 * nodes)
         while time.monotonic() < deadline and not procs.dead():
