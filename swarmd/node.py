@@ -9,7 +9,8 @@ the core's events to the publisher. Transmissions follow absolute deadlines
 into drift; a frame handed to the radio more than 5 ms after it was due is
 counted (``late_tx``: the runtime's own real-time performance). With a backend
 that takes a soft delayed TX (the zenoh medium), each frame is built and handed
-over ``TX_LEAD_S`` before its deadline, to go on air at the deadline in the
+over a lead before its deadline (the backend's ``tx_lead_s``, else ``TX_LEAD_S``),
+to go on air at the deadline in the
 radio's clock (as firmware programs a DW3000's delayed TX): a loop that wakes a
 few ms late then still transmits on time, so frames do not bunch up behind a
 busy host. The radio says when the frame really went out; one more than 5 ms
@@ -67,6 +68,7 @@ from swarmd.backends.base import (
     SensorEvent,
     StateChanged,
     TxDone,
+    handover_lead_s,
     ranges_onboard,
     sensor_events,
     takes_soft_delayed_tx,
@@ -86,7 +88,8 @@ from swarmd.sim.clock import TICKS_PER_S
 
 #: A transmission started later than this after its deadline counts as late, s.
 LATE_TX_S: Final = 0.005
-#: How long before its deadline a frame is handed to a backend that takes soft delayed TX, s.
+#: How long before its deadline a frame is handed to a backend that takes soft delayed TX
+#: (or a TDMA slot's frame to any backend), unless the backend has a ``tx_lead_s``, s.
 TX_LEAD_S: Final = 0.005
 #: asyncio may run a timer this much before its time; a deadline this close counts as due, s.
 _EARLY_S: Final = 1e-6
@@ -281,7 +284,8 @@ class Node:
             self._next_seq = self._counter.start()
         #: Backend handle -> (message seq, the at_ts asked for, or None: immediate).
         self._pending_tx: dict[int, tuple[int, int | None]] = {}
-        self._tx_lead_s = TX_LEAD_S if takes_soft_delayed_tx(backend) else 0.0
+        lead_s = handover_lead_s(backend, TX_LEAD_S)
+        self._tx_lead_s = lead_s if takes_soft_delayed_tx(backend) else 0.0
         self.frames_sent = 0
         self.late_tx = 0
         #: Frames handed over in time that the radio still sent > LATE_TX_S after at_ts.
@@ -335,7 +339,7 @@ class Node:
         if config.mac == "tdma":
             assert config.tdma.n_slots is not None  # NodeConfig checks it
             self.tdma = NodeTdma(self.address, config.tdma.to_config(config.tdma.n_slots),
-                                 TX_LEAD_S)  # fmt: skip
+                                 lead_s)  # fmt: skip
 
     # -- lifecycle ---------------------------------------------------------------------------
 

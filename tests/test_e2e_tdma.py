@@ -98,8 +98,11 @@ def swarm() -> Iterator[Swarm]:
         for what in ("*/tdma", "*/range", "world/truth")
     ]
     sw.spawn("world", "--swarm", SWARM, "--nodes", str(len(NODES)), "--connect", sw.endpoint)
+    # Each slot's frame is handed to the backend 20 ms ahead (two slots), not the default 5:
+    # a request crosses the router to the world, and on a loaded host that takes more than
+    # 5 ms now and then (docs/benchmarks.md § Slots on air).
     env = {"SWARMD_MAC": "tdma", "SWARMD_TDMA__N_SLOTS": str(N_SLOTS),
-           "SWARMD_TDMA__SLOT_MS": "10"}  # fmt: skip
+           "SWARMD_TDMA__SLOT_MS": "10", "SWARMD_BACKENDS__ZENOH__TX_LEAD_S": "0.02"}  # fmt: skip
     for addr in NODES:
         sw.spawn("run", "--address", str(addr), "--swarm", SWARM, "--connect", sw.endpoint,
                  env=env)  # fmt: skip

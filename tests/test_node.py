@@ -192,6 +192,18 @@ async def test_frames_are_handed_over_a_lead_ahead_and_late_means_late_on_air() 
     assert node.late_tx <= len(radio.handovers) // 2
 
 
+async def test_a_backend_with_a_tx_lead_gets_its_frames_that_far_ahead() -> None:
+    radio = _SoftRadio(SwarmRanging(2), moved_s=0.0)
+    radio.tx_lead_s = 0.02  # type: ignore[attr-defined]  # as the zenoh medium's option
+    await _run_node(0.8, 0.0, radio)
+    leads = [((at_ts - _ticks(at) + (1 << 39)) & TS_MASK) - (1 << 39)
+             for at, at_ts, _ in radio.handovers if at_ts is not None]  # fmt: skip
+    assert len(leads) >= 8
+    # 20 ms ahead less the loop's lateness; most wake-ups are within 5 ms of their time.
+    assert all(0 < lead <= 0.0201 * TICKS_PER_S for lead in leads)
+    assert sum(lead > 0.015 * TICKS_PER_S for lead in leads) >= len(leads) // 2
+
+
 async def test_the_outbox_puts_the_distances_of_one_loop_turn_in_one_burst() -> None:
     """Nodes of one process defer their range puts; they all go out at the next turn, in order."""
     loop = asyncio.get_running_loop()

@@ -211,6 +211,17 @@ class Backend(Protocol):
         ...
 
 
+def handover_lead_s(backend: object, default: float) -> float:
+    """How long before a frame's on-air time the runtime hands it to ``backend``, s.
+
+    A backend whose path to the air has a configurable allowance says so with a
+    ``tx_lead_s`` attribute (the zenoh medium's option of that name: its requests
+    cross a router to the world); the others get ``default``.
+    """
+    lead = getattr(backend, "tx_lead_s", None)
+    return float(lead) if isinstance(lead, int | float) and lead > 0 else default
+
+
 def takes_soft_delayed_tx(backend: object) -> bool:
     """Whether ``backend.transmit`` takes ``soft=True``: "at ``at_ts``, or at once if passed".
 

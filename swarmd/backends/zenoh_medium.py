@@ -88,7 +88,9 @@ OPTIONS: Final[dict[str, float | int]] = {
     "latency_s": 0.0002,
     #: An immediate TX goes on air this long after ``transmit`` in our radio clock (a
     #: soft delayed TX), so queueing on the way to the world does not move it; 0: on
-    #: arrival at the world (plus its ``tx_latency_s``), s.
+    #: arrival at the world (plus its ``tx_latency_s``), s. The node also hands each
+    #: frame over this long before its deadline (a TDMA slot's too): raise it on a host
+    #: so loaded that requests take longer than that to reach the world.
     "tx_lead_s": 0.005,
     #: A TxDone that has not come this long after the expected TX time is a "timeout", s.
     "tx_timeout_s": 1.0,
@@ -293,7 +295,9 @@ class ZenohMediumBackend:
         #: Our drone's odometry, when the world flies drones (bounded like ``events``).
         self.sensor_events: asyncio.Queue[SensorEvent] = asyncio.Queue()
         self._latency_s = float(opts["latency_s"])
-        self._lead_ticks = round(float(opts["tx_lead_s"]) * TICKS_PER_S)
+        #: How far ahead the runtime hands frames over (`base.handover_lead_s`), s.
+        self.tx_lead_s = float(opts["tx_lead_s"])
+        self._lead_ticks = round(self.tx_lead_s * TICKS_PER_S)
         self._tx_timeout_s = float(opts["tx_timeout_s"])
         self._max_queue = int(opts["max_queue"])
         self._tx_key = world_key(swarm, f"medium/tx/{address}")
