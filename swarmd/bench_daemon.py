@@ -37,7 +37,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -46,7 +45,7 @@ import time
 from pathlib import Path
 from typing import IO, Any, Final, TextIO
 
-from swarmd.daemon import free_port
+from swarmd.daemon import free_port, stop_processes
 from swarmd.mac.ranging import Selection
 
 #: The bars of the issue: late transmissions (fraction) and RX-to-publish p99 (ms).
@@ -209,17 +208,7 @@ class SwarmProcesses:
 
     def stop(self, names: list[str], timeout: float = 10.0) -> None:
         """SIGTERM ``names`` together; SIGKILL whatever is still running after ``timeout``."""
-        procs = [self.procs[n] for n in names if n in self.procs]
-        for proc in procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout
-        for proc in procs:
-            try:
-                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_processes([self.procs[n] for n in names if n in self.procs], timeout)
 
     def close(self) -> None:
         for err in self._errs.values():

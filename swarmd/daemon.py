@@ -13,8 +13,10 @@ import contextlib
 import re
 import signal
 import socket
+import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
@@ -49,6 +51,20 @@ def free_port(kind: socket.SocketKind = socket.SOCK_STREAM) -> int:
     finally:
         for s in held:
             s.close()
+
+
+def stop_processes(procs: Sequence[subprocess.Popen[bytes]], timeout_s: float = 10.0) -> None:
+    """SIGTERM ``procs`` together; SIGKILL (and reap) whatever still runs ``timeout_s`` later."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    for proc in procs:
+        try:
+            proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 class SessionError(RuntimeError):

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any, TextIO
 
+from swarmd.daemon import stop_processes
 from swarmd.mac.ranging import RangingConfig, Selection
 from swarmd.replay import Replay
 from swarmd.tracegen import TraceGenConfig, generate
@@ -151,20 +152,6 @@ def _tail(log: IO[bytes], size: int = 400) -> str:
     return log.read().decode(errors="replace")[-size:].strip()
 
 
-def _stop(procs: list[subprocess.Popen[bytes]], timeout_s: float = 10.0) -> None:
-    """SIGTERM, then SIGKILL whatever has not exited ``timeout_s`` later."""
-    for proc in procs:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + timeout_s
-    for proc in procs:
-        try:
-            proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 async def _first_exit(procs: list[subprocess.Popen[bytes]]) -> subprocess.Popen[bytes]:
     """The first of ``procs`` to exit (polled: they are not asyncio's children)."""
     import asyncio
@@ -213,8 +200,8 @@ def run_live_demo(
         except RuntimeError as exc:
             out.write(f"swarmd demo: {exc}\n")
         finally:  # the world and nodes first, while their router still carries their goodbyes
-            _stop(procs[1:])
-            _stop(procs[:1])
+            stop_processes(procs[1:])
+            stop_processes(procs[:1])
         failed = [p for p in procs if p.returncode not in (0, -signal.SIGTERM)]
         for proc in failed:
             out.write(f"{_command(proc)!r} exited with {proc.returncode}\n")
