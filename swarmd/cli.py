@@ -202,10 +202,22 @@ def node_addresses(text: str) -> list[int]:
     return addresses
 
 
+def _enter_realtime(args: argparse.Namespace) -> None:
+    """``--realtime PRIO``: SCHED_RR before the zenoh session opens (its threads inherit it)."""
+    if args.realtime is None:
+        return
+    from swarmd.daemon import enter_realtime
+
+    try:
+        enter_realtime(args.realtime)
+    except ValueError as exc:
+        raise InputError(str(exc)) from exc
+
+
 def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.backends.base import load_backend
     from swarmd.config import NodeConfig
-    from swarmd.daemon import check_shared_process, enter_realtime, run_nodes
+    from swarmd.daemon import check_shared_process, run_nodes
 
     overrides = _zenoh_overrides(args)
     if args.swarm:
@@ -217,8 +229,6 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
         configs.append(_load_config(NodeConfig, args, overrides))
     try:
         check_shared_process(configs)
-        if args.realtime is not None:
-            enter_realtime(args.realtime)
         # A backend that can check its options does so now, before zenoh waits for a router.
         for config in configs:
             check = getattr(load_backend(config.node.backend), "check_config", None)
@@ -226,6 +236,7 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
                 check(config.backends.get(config.node.backend, {}))
     except ValueError as exc:
         raise InputError(str(exc)) from exc
+    _enter_realtime(args)
     return _serve(run_nodes(configs))
 
 
@@ -239,13 +250,7 @@ def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
     if args.nodes is not None:
         overrides["nodes"] = args.nodes
     config = _load_config(WorldConfig, args, overrides)
-    if args.realtime is not None:
-        from swarmd.daemon import enter_realtime
-
-        try:
-            enter_realtime(args.realtime)
-        except ValueError as exc:
-            raise InputError(str(exc)) from exc
+    _enter_realtime(args)
     return _serve(run_world(config))
 
 
@@ -254,6 +259,7 @@ def cmd_router(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.daemon import run_router
 
     config = _load_config(RouterConfig, args, _zenoh_overrides(args))
+    _enter_realtime(args)
     return _serve(run_router(config))
 
 
@@ -594,7 +600,7 @@ def build_parser() -> argparse.ArgumentParser:
         '({"experiment": NAME, "rows": [...]}) and DIR/NAME.png. '
         "Experiments: table1-reception, fig13-density, fig10-mismatch, accuracy-motion, "
         "bus-boarding, network-map, ekf-convergence, ekf-unobservable, formation-13, "
-        "tdma-scalability, tdma-join-leave, tdma-multihop, daemon-formation (see "
+        "tdma-scalability, tdma-fairness, tdma-join-leave, tdma-multihop, daemon-formation (see "
         "docs/experiments.md).",
     )
     p.add_argument("name", help="experiment name")
@@ -672,6 +678,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", help="router configuration (TOML)")
     zenoh_flags(p, listen=True)
+    realtime_flag(p)
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser(

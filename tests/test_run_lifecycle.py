@@ -30,6 +30,14 @@ def _start_node(*flags: str) -> subprocess.Popen[bytes]:
     return _start("run", "--address", "1", *flags)
 
 
+def _start_router(*flags: str) -> subprocess.Popen[bytes]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    return subprocess.Popen(
+        [sys.executable, "-m", "swarmd", "router", "--listen", endpoint, *flags],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+
+
 def _threads(pid: int) -> list[int]:
     return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
 
@@ -49,8 +57,9 @@ def test_a_node_waiting_for_its_router_says_so_and_stops_at_sigterm() -> None:
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_RR needs root (CI runs as root)")
-def test_realtime_puts_every_thread_of_the_node_in_sched_rr() -> None:
-    node = _start_node("--realtime", "3")
+@pytest.mark.parametrize("command", ["run", "router"])
+def test_realtime_puts_every_thread_in_sched_rr(command: str) -> None:
+    node = _start_node("--realtime", "3") if command == "run" else _start_router("--realtime", "3")
     try:
         deadline = time.monotonic() + 10
         while len(_threads(node.pid)) < 4 and time.monotonic() < deadline:  # zenoh's are up
@@ -68,11 +77,12 @@ def test_realtime_puts_every_thread_of_the_node_in_sched_rr() -> None:
         node.communicate()
 
 
-@pytest.mark.parametrize("command", ["run", "world"])
+@pytest.mark.parametrize("command", ["run", "world", "router"])
 @pytest.mark.parametrize("priority", ["0", "100"])
 def test_a_realtime_priority_out_of_range_is_a_one_line_error(command: str, priority: str) -> None:
     flags = ("--realtime", priority)
-    node = _start_node(*flags) if command == "run" else _start(command, *flags)
+    start = {"run": _start_node, "router": _start_router}.get(command)
+    node = start(*flags) if start else _start(command, *flags)
     _, err = node.communicate(timeout=30)
     assert node.returncode == 2
     lines = err.decode().strip().splitlines()

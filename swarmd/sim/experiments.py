@@ -38,9 +38,11 @@ from swarmd.sim.map_experiments import network_map, plot_network_map
 from swarmd.sim.mobility import ApproachRetreat
 from swarmd.sim.scenario import Scenario, parse_scenario
 from swarmd.sim.tdma_experiments import (
+    plot_fairness,
     plot_join_leave,
     plot_multihop,
     plot_scalability,
+    tdma_fairness,
     tdma_join_leave,
     tdma_multihop,
     tdma_scalability,
@@ -594,6 +596,7 @@ EXPERIMENTS: dict[str, Experiment] = {
     "tdma-scalability": Experiment(tdma_scalability, plot_scalability, 30),
     "tdma-join-leave": Experiment(tdma_join_leave, plot_join_leave, 20),
     "tdma-multihop": Experiment(tdma_multihop, plot_multihop, 20),
+    "tdma-fairness": Experiment(tdma_fairness, plot_fairness, 10),
     "daemon-formation": Experiment(daemon_formation, plot_daemon_formation, 3),
 }
 

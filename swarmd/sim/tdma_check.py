@@ -4,20 +4,32 @@ It knows nothing of the scheduler: it builds the unit-disk graph of the
 communication range itself and reports every pair of nodes within two hops
 that share a send slot (a receiver between them, or one of them, would lose
 frames), the slots each node could still take (free within two hops), whether
-every node holds its own slot, and how much of the channel each node's
-neighbourhood uses. ``swarmd sim``-style results (``positions``, ``range_m``,
-``schedule``) can be checked by anyone with the same function.
+every node holds its own slot, how much of the channel each node's
+neighbourhood uses, and how evenly the slots are shared (:func:`slot_shares`;
+the nodes above the fair share of seed 003 §V-E). ``swarmd sim``-style results
+(``positions``, ``range_m``, ``schedule``) can be checked by anyone with the
+same function.
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Conflict", "ScheduleReport", "check_schedule", "unit_disk_links", "within_two_hops"]
+__all__ = [
+    "Conflict",
+    "ScheduleReport",
+    "SlotShares",
+    "check_schedule",
+    "fair_share_threshold",
+    "slot_shares",
+    "unit_disk_links",
+    "within_two_hops",
+]
 
 
 def unit_disk_links(
@@ -74,6 +86,10 @@ class ScheduleReport:
     neighborhood_usage: float
     #: Slots used by more than one node (spatial reuse).
     multiplexed: int
+    #: Nodes holding more than :func:`fair_share_threshold` slots (§V-E would make them release).
+    above_fair_share: tuple[int, ...]
+    #: How evenly the send slots are spread over the nodes.
+    shares: SlotShares
 
     @property
     def ok(self) -> bool:
@@ -83,6 +99,50 @@ class ScheduleReport:
     @property
     def idle_nodes(self) -> int:
         return sum(1 for slots in self.idle.values() if slots)
+
+
+def fair_share_threshold(n_slots: int, two_hop: int) -> float:
+    """Seed 003 §V-E: a node with more than 2n/card(aN²) send slots must release some."""
+    return 2 * n_slots / two_hop if two_hop else math.inf
+
+
+@dataclass(frozen=True, slots=True)
+class SlotShares:
+    """The spread of send-slot counts over the nodes of one schedule."""
+
+    mean: float
+    median: float
+    #: 10th and 90th percentiles (nearest rank).
+    p10: int
+    p90: int
+    max: int
+    #: Jain's index (Σx)² / (N·Σx²): 1 when every node holds as many, 1/N when one holds all.
+    jain: float
+    #: The share of all send slots held by the 5 % of nodes that hold the most.
+    top5_share: float
+
+
+def slot_shares(counts: Sequence[int]) -> SlotShares:
+    """:class:`SlotShares` of the per-node send-slot ``counts`` (at least one node)."""
+    if not counts:
+        raise ValueError("no nodes")
+    ranked = sorted(counts)
+    total = sum(ranked)
+    squares = sum(c * c for c in ranked)
+    top = max(1, round(len(ranked) * 0.05))
+
+    def rank(q: float) -> int:
+        return ranked[min(len(ranked) - 1, max(0, math.ceil(q * len(ranked)) - 1))]
+
+    return SlotShares(
+        mean=total / len(ranked),
+        median=statistics.median(ranked),
+        p10=rank(0.10),
+        p90=rank(0.90),
+        max=ranked[-1],
+        jain=total * total / (len(ranked) * squares) if squares else 1.0,
+        top5_share=sum(ranked[-top:]) / total if total else 0.0,
+    )
 
 
 def check_schedule(
@@ -140,4 +200,10 @@ def check_schedule(
         mean_send_slots=statistics.fmean(len(v) for v in slots.values()) if slots else 0.0,
         neighborhood_usage=statistics.fmean(usage) if usage else 0.0,
         multiplexed=sum(1 for count in users.values() if count > 1),
+        above_fair_share=tuple(
+            node
+            for node in sorted(slots)
+            if len(slots[node]) > fair_share_threshold(n, len(two[node]))
+        ),
+        shares=slot_shares([len(v) for v in slots.values()] or [0]),
     )

@@ -25,6 +25,7 @@ positions alone. Definitions (docs/experiments.md has the discussion):
 
 from __future__ import annotations
 
+import itertools
 import math
 import random
 import statistics
@@ -33,9 +34,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from swarmd.mac.tdma import Contention, TdmaConfig, slots_of
 from swarmd.sim.parallel import run_parallel
-from swarmd.sim.tdma_check import check_schedule
+from swarmd.sim.tdma_check import check_schedule, unit_disk_links
+from swarmd.sim.tdma_packing import PackingRule, greedy_packing
 from swarmd.sim.tdma_slots import FrameSnapshot, SlotRun, SlotSimulation, settled_frame
 
 if TYPE_CHECKING:
@@ -288,6 +292,166 @@ def plot_scalability(rows: list[Row], series: dict[str, Any], path: Path) -> Non
         a.grid(alpha=0.3, axis="y")
         a.legend(fontsize=7)
     fig.suptitle("Distributed TDMA scalability: 50 m x 50 m, 5 m range, 3 ms slots")
+    _save(fig, path)
+
+
+# -- tdma-fairness ------------------------------------------------------------------------------
+
+#: The central references of :mod:`swarmd.sim.tdma_packing`, from the tightest packing (fewest
+#: 2-hop neighbours first) through noisier orders to a random one, and both held to §V-E.
+FAIRNESS_RULES = (
+    PackingRule("degree"),
+    PackingRule("degree", noise=2),
+    PackingRule("degree", noise=5),
+    PackingRule("degree", noise=10),
+    PackingRule("degree", noise=20),
+    PackingRule("random"),
+    PackingRule("degree", capped=True),
+    PackingRule("random", capped=True),
+)
+#: The distributed scheduler's row.
+SWARMD = "swarmd (distributed)"
+FAIRNESS_NODES = 1000
+#: The per-run figures of how evenly the slots are shared, averaged over the runs.
+SHARE_FIGURES = ("median", "p10", "p90", "max", "jain", "top5_share", "above_fair_share")
+#: Points of the Lorenz curves kept in the result (share of nodes 0..1).
+LORENZ_POINTS = 101
+
+
+@dataclass(frozen=True)
+class FairnessJob:
+    nodes: int
+    seed: int
+    #: None: the distributed scheduler, as in tdma-scalability.
+    rule: PackingRule | None
+
+
+def run_fairness(job: FairnessJob) -> dict[str, Any]:
+    """One layout, one scheduler: the final schedule's totals and how evenly it shares them."""
+    positions = scale_positions(job.nodes, job.seed)
+    if job.rule is None:
+        config = TdmaConfig(n_slots=job.nodes, slot_s=SLOT_S)
+        run = SlotSimulation(config, positions, RANGE_M, seed=job.seed).run(MAX_FRAMES)
+        schedule = run.schedule()
+    else:
+        links = unit_disk_links(positions, RANGE_M)
+        schedule = greedy_packing(links, job.nodes, job.rule, np.random.default_rng(job.seed))
+    report = check_schedule(positions, RANGE_M, schedule, n_slots=job.nodes)
+    shares = report.shares
+    return {
+        "conflicts": len(report.conflicts),
+        "missing_own": len(report.missing_own),
+        "idle_nodes": report.idle_nodes,
+        "neighbors": report.mean_neighbors,
+        "send_slots": report.mean_send_slots,
+        "usage": report.neighborhood_usage,
+        "above_fair_share": len(report.above_fair_share) / report.nodes,
+        "median": shares.median,
+        "p10": shares.p10,
+        "p90": shares.p90,
+        "max": shares.max,
+        "jain": shares.jain,
+        "top5_share": shares.top5_share,
+        "counts": sorted(len(slots) for slots in schedule.values()),
+    }
+
+
+def lorenz(counts: Sequence[int], points: int = LORENZ_POINTS) -> list[float]:
+    """The share of all slots held by the poorest fraction k/(points-1) of the nodes."""
+    ranked = sorted(counts)
+    total = sum(ranked) or 1
+    cumulative = [0, *itertools.accumulate(ranked)]
+    return [cumulative[round(k * len(ranked) / (points - 1))] / total for k in range(points)]
+
+
+def tdma_fairness(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
+    """What Eq. (9)'s LN_sS rewards at 1000 nodes: totals against how evenly slots are shared.
+
+    The layouts are tdma-scalability's (the same seeds), so the distributed rows are its
+    first runs; every schedule, central or distributed, goes through the same checker.
+    """
+    nodes = 100 if quick else FAIRNESS_NODES
+    runs = 1 if quick else runs
+    rules: list[PackingRule | None] = [None, *FAIRNESS_RULES]
+    jobs = [
+        FairnessJob(nodes, seed * 100_000 + nodes * 100 + r, rule)
+        for rule in rules
+        for r in range(runs)
+    ]
+    results = run_parallel(run_fairness, jobs, progress, "tdma-fairness")
+    rows: list[Row] = []
+    lorenz_curves: dict[str, list[float]] = {}
+    t_cycle = SLOT_S * nodes
+    for rule in rules:
+        name = SWARMD if rule is None else rule.name
+        mine = [res for job, res in zip(jobs, results, strict=True) if job.rule == rule]
+        neighbours = _mean([r["neighbors"] for r in mine])
+        avg_ss = _mean([r["send_slots"] for r in mine])
+        ln_ss = (1 + neighbours) * avg_ss / t_cycle
+        rows.append(
+            {
+                "scheduler": name,
+                "N_Nodes": nodes,
+                "runs": len(mine),
+                "conflict_free_runs": sum(1 for r in mine if not r["conflicts"]),
+                "own_slot_kept_runs": sum(1 for r in mine if not r["missing_own"]),
+                "maximal_runs": sum(1 for r in mine if not r["idle_nodes"]),
+                "N_Neighbors": neighbours,
+                "Avg_sS": avg_ss,
+                "LN_sS": ln_ss,
+                "LN_sS_at_least_90pct": ln_ss >= 0.9 / SLOT_S,
+                "neighborhood_usage": _mean([r["usage"] for r in mine]),
+                **{key: _mean([r[key] for r in mine]) for key in SHARE_FIGURES},
+            }
+        )
+        lorenz_curves[name] = lorenz(mine[0]["counts"])
+    paper = PAPER_TABLE3.get(nodes, {})
+    return rows, {"lorenz_run0": lorenz_curves, "paper": paper}
+
+
+def plot_fairness(rows: list[Row], series: dict[str, Any], path: Path) -> None:
+    from swarmd.sim.experiments import _pyplot, _save
+
+    plt = _pyplot()
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 5))
+    by_name = {r["scheduler"]: r for r in rows}
+    chain = [by_name[rule.name] for rule in FAIRNESS_RULES if not rule.capped]
+    ax.plot([r["jain"] for r in chain], [r["LN_sS"] for r in chain], "o-", color="tab:blue",
+            label="central greedy: 2-hop degree first, + noise, random")  # fmt: skip
+    capped = [by_name[rule.name] for rule in FAIRNESS_RULES if rule.capped]
+    ax.plot([r["jain"] for r in capped], [r["LN_sS"] for r in capped], "s", color="tab:green",
+            label="central greedy held to §V-E's fair share")  # fmt: skip
+    for k, r in [*enumerate(chain), *enumerate(capped, start=1)]:
+        label = str(r["scheduler"]).replace("degree + noise ", "noise σ ")
+        ax.annotate(f"{label}, median {r['median']:.2g}", (r["jain"], r["LN_sS"]),
+                    textcoords="offset points", xytext=(7, -11 if k % 2 else 4),
+                    fontsize=7)  # fmt: skip
+    ours = by_name[SWARMD]
+    ax.plot(ours["jain"], ours["LN_sS"], "*", ms=16, color="tab:red",
+            label=f"swarmd, distributed (median {ours['median']:.2g})")  # fmt: skip
+    ax.axhline(0.9 / SLOT_S, color="black", ls=":", lw=1, label="acceptance: 90 % of 1/t_slot")
+    paper = series.get("paper", {})
+    if "LN_sS" in paper:
+        ax.axhline(paper["LN_sS"], color="tab:gray", ls="--", lw=1,
+                   label=f"seed 003 Table III ({paper['LN_sS']})")  # fmt: skip
+    ax.set_xlabel("Jain's fairness index of the send slots (1 = all equal)")
+    ax.set_ylabel("LN_sS (slots/s, Eq. 9)")
+    nodes = rows[0]["N_Nodes"]
+    ax.set_title(f"{nodes} nodes: channel use against fairness (mean of {rows[0]['runs']} layouts)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
+    share = [k / (LORENZ_POINTS - 1) for k in range(LORENZ_POINTS)]
+    curves = series["lorenz_run0"]
+    for name, colour in ((SWARMD, "tab:red"), (PackingRule("degree").name, "tab:blue"),
+                         (PackingRule("random").name, "tab:purple"),
+                         (PackingRule("degree", capped=True).name, "tab:green")):  # fmt: skip
+        ax2.plot(share, curves[name], "-", color=colour, label=name)
+    ax2.plot([0, 1], [0, 1], ":", color="black", lw=1, label="every node as many")
+    ax2.set_xlabel("share of the nodes, fewest slots first")
+    ax2.set_ylabel("share of all send slots")
+    ax2.set_title("who holds the slots (Lorenz curve, first layout)")
+    ax2.grid(alpha=0.3)
+    ax2.legend(fontsize=7)
     _save(fig, path)
 
 

@@ -51,6 +51,21 @@ def test_multihop_quick(tmp_path: Path) -> None:
     assert isinstance(stage2["multiplexed_mean"], float) and stage2["multiplexed_mean"] >= 21
 
 
+def test_fairness_quick(tmp_path: Path) -> None:
+    rows = {str(r["scheduler"]): r for r in _rows("tdma-fairness", tmp_path)}
+    assert next(iter(rows)) == "swarmd (distributed)" and len(rows) == 9
+    for row in rows.values():
+        assert row["conflict_free_runs"] == row["own_slot_kept_runs"] == row["runs"] == 1
+        assert 0 < float(row["jain"]) <= 1  # type: ignore[arg-type]
+    # The tightest packing uses the most slots, and the capped ones keep §V-E.
+    assert rows["degree"]["LN_sS"] >= rows["random"]["LN_sS"]  # type: ignore[operator]
+    assert rows["degree, capped"]["above_fair_share"] == 0
+    assert rows["random, capped"]["above_fair_share"] == 0
+    doc = json.loads((tmp_path / "result.json").read_text())
+    curve = doc["series"]["lorenz_run0"]["swarmd (distributed)"]
+    assert len(curve) == 101 and curve[0] == 0 and curve[-1] == 1
+
+
 def test_bench_tdma_command() -> None:
     import io
 

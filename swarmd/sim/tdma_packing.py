@@ -1,0 +1,96 @@
+"""Central reference schedules for seed 003's layouts: what a scheduler that sees everything packs.
+
+The distributed scheduler (:mod:`swarmd.mac.tdma`) is judged against these. Each
+is a greedy packing over the 2-hop conflict graph of the unit disk: for every
+slot, its owner first (every node keeps its own slot), then the other nodes in
+a given order, each taking the slot when nobody within two hops holds it yet.
+The order decides both how many slots are used and who gets them:
+
+* ``random`` -- a fresh random order per slot, as a random sequential packing;
+* ``degree`` -- fewest 2-hop neighbours first (ties at random per slot): the
+  classic heuristic for large independent sets, so the most slots in total,
+  which is what Eq. (9)'s LN_sS and Total_N_sS count;
+* ``degree`` with ``noise`` -- the 2-hop degree plus Gaussian noise of that
+  standard deviation, drawn per slot: between the two;
+* ``capped`` -- no node takes more than §V-E's fair share, 2n/card(aN²)
+  (:func:`~swarmd.sim.tdma_check.fair_share_threshold`).
+
+Pure: the layout's links and a seeded generator in, a schedule out, to be
+checked by :func:`~swarmd.sim.tdma_check.check_schedule` like any other.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from swarmd.sim.tdma_check import fair_share_threshold, within_two_hops
+
+__all__ = ["PackingRule", "greedy_packing"]
+
+
+@dataclass(frozen=True)
+class PackingRule:
+    """How :func:`greedy_packing` orders the nodes competing for a slot."""
+
+    order: Literal["random", "degree"]
+    #: Standard deviation of the noise added to the 2-hop degree (``degree`` only).
+    noise: float = 0.0
+    #: Hold every node to §V-E's fair share.
+    capped: bool = False
+
+    @property
+    def name(self) -> str:
+        noise = f" + noise {self.noise:g}" if self.noise else ""
+        return self.order + noise + (", capped" if self.capped else "")
+
+
+def greedy_packing(
+    links: Mapping[int, frozenset[int]],
+    n_slots: int,
+    rule: PackingRule,
+    rng: np.random.Generator,
+) -> dict[int, tuple[int, ...]]:
+    """Send slots per node (IDs and slots 1..``n_slots``; node ``i`` owns slot ``i``)."""
+    ids = sorted(links)
+    index = {node: k for k, node in enumerate(ids)}
+    count = len(ids)
+    two = within_two_hops(links)
+    conflict = np.zeros((count, count), dtype=bool)
+    for node, near in two.items():
+        conflict[index[node], [index[q] for q in near]] = True
+    conflict[np.arange(count), np.arange(count)] = True
+    degree = conflict.sum(axis=1) - 1
+    caps = np.array(
+        [fair_share_threshold(n_slots, int(d)) if rule.capped else math.inf for d in degree]
+    )
+    # Every node's own slot counts from the start, so that a cap leaves room for it.
+    held = np.array([1 if 1 <= node <= n_slots else 0 for node in ids], dtype=np.int64)
+    taken: list[list[int]] = [[] for _ in ids]
+    for slot in range(1, n_slots + 1):
+        blocked = np.zeros(count, dtype=bool)
+        owner = index.get(slot)
+        if owner is not None:
+            taken[owner].append(slot)
+            blocked |= conflict[owner]
+        for k in _order(rule, degree, rng).tolist():
+            if not blocked[k] and held[k] + 1 <= caps[k]:
+                taken[k].append(slot)
+                held[k] += 1
+                blocked |= conflict[k]
+    return {node: tuple(taken[index[node]]) for node in ids}
+
+
+def _order(
+    rule: PackingRule, degree: npt.NDArray[np.int64], rng: np.random.Generator
+) -> npt.NDArray[np.intp]:
+    if rule.order == "random":
+        return rng.permutation(len(degree))
+    if rule.noise:
+        return np.argsort(degree + rng.normal(0.0, rule.noise, len(degree)), kind="stable")
+    return np.lexsort((rng.random(len(degree)), degree))

@@ -1,0 +1,75 @@
+"""The central reference packings and the checker's fairness figures (docs/experiments.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarmd.sim.tdma_check import check_schedule, fair_share_threshold, slot_shares, unit_disk_links
+from swarmd.sim.tdma_experiments import FAIRNESS_RULES, SLOT_S, scale_positions
+from swarmd.sim.tdma_packing import PackingRule, greedy_packing
+
+# A line 1 - 2 - 3 - 4, 4 m apart, range 5 m: 1 and 4 are three hops apart.
+LINE = {1: (0.0, 0.0), 2: (4.0, 0.0), 3: (8.0, 0.0), 4: (12.0, 0.0)}
+
+
+def test_degree_first_gives_the_ends_of_a_line_each_others_slot() -> None:
+    links = unit_disk_links(LINE, 5.0)
+    schedule = greedy_packing(links, 4, PackingRule("degree"), np.random.default_rng(0))
+    assert schedule == {1: (1, 4), 2: (2,), 3: (3,), 4: (1, 4)}
+    report = check_schedule(LINE, 5.0, schedule, n_slots=4)
+    assert report.ok and report.idle_nodes == 0 and report.multiplexed == 2
+
+
+def test_slot_shares() -> None:
+    shares = slot_shares([2, 1, 1, 2])
+    assert shares.mean == 1.5 and shares.median == 1.5
+    assert shares.jain == pytest.approx(36 / 40)
+    assert shares.top5_share == pytest.approx(2 / 6)  # the one richest node
+    assert (shares.p10, shares.p90, shares.max) == (1, 2, 2)
+    one_holds_all = slot_shares([0] * 99 + [100])
+    assert one_holds_all.jain == pytest.approx(0.01) and one_holds_all.top5_share == 1.0
+    with pytest.raises(ValueError):
+        slot_shares([])
+
+
+def test_the_checker_names_the_nodes_above_the_fair_share() -> None:
+    # Node 2 has three nodes within two hops: §V-E lets it hold up to 2·6/3 = 4 slots.
+    assert fair_share_threshold(6, 3) == 4
+    fair = check_schedule(LINE, 5.0, {1: [1], 2: [2, 5, 6, 4], 3: [3], 4: [4]}, n_slots=6)
+    assert fair.above_fair_share == ()
+    unfair = check_schedule(LINE, 5.0, {1: [1], 2: [2, 5, 6, 4, 1], 3: [3], 4: [4]}, n_slots=6)
+    assert unfair.above_fair_share == (2,)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_every_packing_is_conflict_free_and_the_caps_hold(seed: int) -> None:
+    positions = scale_positions(150, seed)
+    links = unit_disk_links(positions, 5.0)
+    for rule in FAIRNESS_RULES:
+        schedule = greedy_packing(links, 150, rule, np.random.default_rng(seed))
+        report = check_schedule(positions, 5.0, schedule, n_slots=150)
+        assert report.ok, rule.name
+        if rule.capped:
+            assert report.above_fair_share == (), rule.name
+        else:
+            assert report.idle_nodes == 0, rule.name  # a greedy packing leaves nothing free
+
+
+def test_at_1000_nodes_the_bar_takes_a_packing_that_starves_the_median_node() -> None:
+    """The claim of docs/experiments.md § tdma-fairness, on tdma-scalability's first layout."""
+    positions = scale_positions(1000, 1 * 100_000 + 1000 * 100)
+    links = unit_disk_links(positions, 5.0)
+
+    def figures(rule: PackingRule) -> tuple[float, float, float]:
+        schedule = greedy_packing(links, 1000, rule, np.random.default_rng(0))
+        report = check_schedule(positions, 5.0, schedule, n_slots=1000)
+        assert report.ok
+        ln_ss = (1 + report.mean_neighbors) * report.mean_send_slots / (1000 * SLOT_S)
+        return ln_ss, report.shares.median, report.shares.top5_share
+
+    ln_ss, median, top5 = figures(PackingRule("degree"))
+    assert ln_ss >= 0.9 / SLOT_S  # 300 slots/s: the acceptance is reachable...
+    assert median <= 2 and top5 > 0.8  # ...by leaving most nodes their own slot only
+    capped, capped_median, _ = figures(PackingRule("degree", capped=True))
+    assert capped < 250 and capped_median > 10  # held to §V-E's fair share: far below
