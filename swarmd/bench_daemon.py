@@ -45,8 +45,8 @@ import time
 from pathlib import Path
 from typing import IO, Any, Final, TextIO
 
+from swarmd.config import swarm_size_env
 from swarmd.daemon import free_port, stop_processes
-from swarmd.mac.ranging import Selection
 
 #: The bars of the issue: late transmissions (fraction) and RX-to-publish p99 (ms).
 MAX_LATE_FRACTION: Final = 0.01
@@ -316,6 +316,7 @@ def bench_swarm(
     routers: int = 1,
     per_process: int = 1,
     realtime: int | None = None,
+    realtime_routers: bool = False,
     startup_timeout_s: float | None = None,
 ) -> DaemonBenchRow:
     """Start router(s) + world + ``nodes`` nodes, measure a ``duration_s`` window, stop them.
@@ -329,8 +330,8 @@ def bench_swarm(
     bench's subscriber use router 1. All of it still runs on this host.
 
     ``realtime``: the world and the node processes run in the SCHED_RR class at that
-    priority (``--realtime``); the routers and the bench's subscriber (the dashboard)
-    stay in the normal class.
+    priority (``--realtime``); the routers too with ``realtime_routers``. The bench's
+    subscriber (the dashboard) stays in the normal class.
     """
     from swarmd.backends.zenoh_medium import direct_callback
 
@@ -373,10 +374,12 @@ def bench_swarm(
         with lock:
             ranges[0] += 1
 
+    rt = ("--realtime", str(realtime)) if realtime is not None else ()
+    router_rt = rt if realtime_routers else ()
     try:
-        procs.spawn("router", "router", "--listen", endpoint)
+        procs.spawn("router", "router", "--listen", endpoint, *router_rt)
         for name, listen in zip(router_names[1:], endpoints[1:], strict=True):
-            procs.spawn(name, "router", "--listen", listen, "--connect", endpoint)
+            procs.spawn(name, "router", "--listen", listen, "--connect", endpoint, *router_rt)
         session = open_client_session(endpoint)
         entities.append(
             session.liveliness().declare_subscriber(
@@ -388,11 +391,9 @@ def bench_swarm(
         entities.append(
             session.declare_subscriber(f"swarmd/{swarm}/*/range", direct_callback(on_range))
         )
-        rt = ("--realtime", str(realtime)) if realtime is not None else ()
         procs.spawn("world", "world", "--swarm", swarm, "--nodes", str(nodes),
                     "--connect", endpoint, *rt)  # fmt: skip
-        # As `swarmd demo` and `compose` do: bus boarding once peers outnumber a message's units.
-        node_env = {"SWARMD_RANGING__SELECTION": str(Selection.for_swarm(nodes))}
+        node_env = swarm_size_env(nodes)  # as `swarmd demo` and `compose` set them
         for k, group in enumerate(groups):
             addresses = str(group[0]) if len(group) == 1 else f"{group[0]}-{group[-1]}"
             procs.spawn(group_name(group), "run", "--address", addresses, "--swarm", swarm,
@@ -560,6 +561,7 @@ def run_daemon_bench(
     routers: int = 1,
     per_process: int = 1,
     realtime: int | None = None,
+    realtime_routers: bool = False,
 ) -> int:
     """Benchmark each swarm size in ``sizes`` for ``duration_s``; print a table.
 
@@ -569,7 +571,12 @@ def run_daemon_bench(
     out.write(
         f"swarmd bench daemon: {routers} router(s) + world + N nodes, {per_process} per "
         "process, "
-        + ("" if realtime is None else f"world and nodes at SCHED_RR {realtime}, ")
+        + (
+            ""
+            if realtime is None
+            else f"world, nodes{' and routers' if realtime_routers else ''} at SCHED_RR "
+            f"{realtime}, "
+        )
         + "on loopback, periods "
         f"U[40,80] ms (nominal {1 / MEAN_PERIOD_S:.2f} TX/s per node), {duration_s:g} s "
         f"per size after all are up, {cpus} CPUs\n"
@@ -581,7 +588,12 @@ def run_daemon_bench(
     rows = []
     for n in sizes:
         row = bench_swarm(
-            n, duration_s=duration_s, routers=routers, per_process=per_process, realtime=realtime
+            n,
+            duration_s=duration_s,
+            routers=routers,
+            per_process=per_process,
+            realtime=realtime,
+            realtime_routers=realtime_routers,
         )
         rows.append(row)
         out.write(format_row(row) + "\n")

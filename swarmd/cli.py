@@ -447,12 +447,15 @@ def _sizes(text: str) -> list[int]:
 
 
 def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
+    if args.realtime_routers and args.realtime is None:
+        raise InputError("--realtime-routers needs --realtime PRIO")
     if args.target == "daemon":
         from swarmd.bench_daemon import run_daemon_bench
 
         return run_daemon_bench(
             sizes=_sizes(args.nodes or "5,10,15,20,25"), duration_s=args.duration or 30.0,
             out=out, per_process=args.per_process, realtime=args.realtime,
+            realtime_routers=args.realtime_routers,
         )  # fmt: skip
     if args.target == "sim":
         from swarmd.bench import run_sim_bench
@@ -887,6 +890,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--realtime", type=int, default=None, metavar="PRIO",
         help="daemon: run the world and the nodes with --realtime PRIO (SCHED_RR; needs "
         "root); the routers and the bench's subscriber stay in the normal class",
+    )  # fmt: skip
+    p.add_argument(
+        "--realtime-routers", action="store_true",
+        help="daemon, with --realtime: the routers too",
     )  # fmt: skip
     p.set_defaults(func=cmd_bench)
 

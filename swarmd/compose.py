@@ -19,7 +19,7 @@ import json
 import re
 from pathlib import Path
 
-from swarmd.mac.ranging import Selection
+from swarmd.config import swarm_size_env
 
 _SWARM = re.compile(r"^[A-Za-z0-9_-]+$")
 # Left unquoted: no ":" (flow-context pitfalls, YAML 1.1 base-60 numbers), no leading "-".
@@ -111,9 +111,7 @@ def compose_file(
         {**client, "SWARMD_NODES": str(nodes), "SWARMD_ZENOH__CONNECT": connect},
         depends_on=["router"],
     )
-    node_env = {**client, "SWARMD_ZENOH__CONNECT": connect}
-    if (selection := Selection.for_swarm(nodes)) is not Selection.ADDRESS:
-        node_env["SWARMD_RANGING__SELECTION"] = selection.value  # more peers than a message holds
+    node_env = {**client, "SWARMD_ZENOH__CONNECT": connect, **swarm_size_env(nodes)}
     for i in range(1, nodes + 1):
         lines += _service(
             f"node{i}",

@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, FilePath, ValidationError, mo
 from swarmd.access import access_control
 from swarmd.estimation.ekf import EkfConfig
 from swarmd.estimation.localizer import LocalizerConfig
+from swarmd.mac.ranging import Selection
 from swarmd.sim.scenario import (
     ClockSection,
     MediumSection,
@@ -303,6 +304,26 @@ class RouterConfig(_Strict):
     """The ``swarmd router`` process: zenoh's own router mode."""
 
     zenoh: RouterZenohSection = RouterZenohSection()
+
+
+def swarm_size_env(nodes: int) -> dict[str, str]:
+    """The ``SWARMD_*`` settings every node of a swarm of ``nodes`` needs beyond the defaults.
+
+    The ranging defaults are the firmware's, made for swarms within its limits. A
+    message has reports for 24 peers: beyond, address order never reports the
+    highest addresses, so bus boarding takes every peer in turn. A node keeps 32
+    neighbour tables: beyond, the peers it heard last get none and never range
+    with it, so it keeps one per peer. ``swarmd demo``, ``swarmd compose`` and
+    ``swarmd bench daemon`` set these for the swarms they start.
+    """
+    default = RangingSection()
+    env = {}
+    selection = Selection.for_swarm(nodes, default.max_units)
+    if selection is not Selection.ADDRESS:
+        env["SWARMD_RANGING__SELECTION"] = selection.value
+    if nodes - 1 > default.max_neighbors:
+        env["SWARMD_RANGING__MAX_NEIGHBORS"] = str(nodes - 1)
+    return env
 
 
 class ConfigError(ValueError):

@@ -16,8 +16,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any, TextIO
 
+from swarmd.config import swarm_size_env
 from swarmd.daemon import stop_processes
-from swarmd.mac.ranging import RangingConfig, Selection
+from swarmd.mac.ranging import RangingConfig
 from swarmd.replay import Replay
 from swarmd.tracegen import TraceGenConfig, generate
 
@@ -180,13 +181,10 @@ def run_live_demo(
             world = ["world", "--swarm", swarm, "--nodes", str(nodes), "--connect", endpoint]
             procs.append(_spawn(world, others_log))
             node_env = None
-            if (selection := Selection.for_swarm(nodes)) is not Selection.ADDRESS:
-                # More peers than a message holds reports for: take them in turn.
-                node_env = dict(os.environ, SWARMD_RANGING__SELECTION=selection.value)
-                out.write(
-                    f"swarmd demo: with {nodes} nodes a message has no room for every peer; "
-                    f'ranging.selection = "{selection}" takes them in turn\n'
-                )
+            if sized := swarm_size_env(nodes):
+                node_env = dict(os.environ, **sized)
+                settings = ", ".join(f"{k}={v}" for k, v in sized.items())
+                out.write(f"swarmd demo: {nodes} nodes exceed the firmware's limits: {settings}\n")
             for addr in range(1, nodes + 1):
                 node = ["run", "--address", str(addr), "--swarm", swarm, "--connect", endpoint]
                 procs.append(_spawn(node, others_log, node_env))

@@ -46,3 +46,12 @@ def test_a_frame_sent_late_by_the_radio_is_late_too() -> None:
     # In time at the node, late on air (the request queued on a starved router).
     starved = dataclasses.replace(row, late_on_air=20)
     assert starved.late_fraction == pytest.approx(0.024) and not starved.meets
+
+
+def test_realtime_routers_needs_a_priority(capsys: pytest.CaptureFixture[str]) -> None:
+    from swarmd.cli import main
+
+    assert main(["bench", "daemon", "--realtime-routers"], out=io.StringIO()) == 2
+    assert capsys.readouterr().err.strip() == (
+        "swarmd bench: error: --realtime-routers needs --realtime PRIO"
+    )

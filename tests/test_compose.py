@@ -95,13 +95,20 @@ def test_environment_is_what_the_config_loader_accepts() -> None:
     assert services["router"]["ports"] == ["7500:7500"]
 
 
-@pytest.mark.parametrize(("nodes", "selection"), [(25, "address"), (26, "bus-boarding")])
-def test_a_swarm_larger_than_a_message_takes_its_peers_in_turn(nodes: int, selection: str) -> None:
-    """From 26 nodes a node has more peers than a message's 24 reports: bus boarding."""
+@pytest.mark.parametrize(
+    ("nodes", "selection", "tables"),
+    [(25, "address", 32), (26, "bus-boarding", 32), (40, "bus-boarding", 39)],
+)  # fmt: skip
+def test_a_swarm_larger_than_a_message_takes_its_peers_in_turn(
+    nodes: int, selection: str, tables: int
+) -> None:
+    """From 26 nodes a node has more peers than a message's 24 reports: bus boarding; from 34
+    more peers than the default 32 neighbour tables: one table per peer."""
     services = _services(compose_file(nodes))
     for i in range(1, nodes + 1):
         node = NodeConfig.model_validate(env_overrides(services[f"node{i}"]["environment"]))
         assert node.ranging.selection == selection
+        assert node.ranging.max_neighbors == tables
 
 
 def test_deterministic_and_written(tmp_path: Path) -> None:

@@ -7,7 +7,14 @@ from pathlib import Path
 import pytest
 
 from swarmd.cli import main
-from swarmd.config import ConfigError, NodeConfig, WorldConfig, env_overrides, load
+from swarmd.config import (
+    ConfigError,
+    NodeConfig,
+    WorldConfig,
+    env_overrides,
+    load,
+    swarm_size_env,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -105,3 +112,18 @@ def test_security_settings_reach_zenoh_and_half_settings_are_refused(tmp_path: P
     assert {s["id"] for s in acl["subjects"]} == {"everyone", "world", "node-1", "node-2"}
     with pytest.raises(ConfigError, match="node_user"):
         router(access={"swarm": "a", "node_user": "robot"})
+
+
+@pytest.mark.parametrize(
+    ("nodes", "selection", "tables"),
+    [(25, "address", 32), (26, "bus-boarding", 32), (33, "bus-boarding", 32),
+     (34, "bus-boarding", 33), (254, "bus-boarding", 253)],
+)  # fmt: skip
+def test_a_swarm_beyond_the_firmwares_limits_gets_settings_that_let_every_pair_range(
+    nodes: int, selection: str, tables: int
+) -> None:
+    """24 reports per message, 32 neighbour tables: beyond, some pairs would never range."""
+    overrides = env_overrides(swarm_size_env(nodes))
+    node = NodeConfig.model_validate({"node": {"address": nodes}, **overrides})
+    assert node.ranging.selection == selection
+    assert node.ranging.max_neighbors == tables
