@@ -12,7 +12,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, Any, TextIO
 
@@ -80,15 +80,25 @@ def run_offline_demo(*, nodes: int, duration_s: float, seed: int, out: TextIO) -
 # -- the live demo: router + world + N nodes as real processes ------------------------------------
 
 
+#: systemd's notification settings: meant for the demo (when it runs as a service), not
+#: for its children, whose READY=1 would otherwise speak for it under NotifyAccess=all.
+_SERVICE_ENV = ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")
+
+
 def _spawn(
-    args: list[str], stderr: IO[bytes], env: dict[str, str] | None = None
+    args: list[str], stderr: IO[bytes], extra_env: Mapping[str, str] | None = None
 ) -> subprocess.Popen[bytes]:
-    """``swarmd ARGS`` as a child, its stderr to a file (a pipe nobody reads would fill up)."""
+    """``swarmd ARGS`` as a child, its stderr to a file (a pipe nobody reads would fill up).
+
+    The child gets our environment without systemd's notification settings, plus
+    ``extra_env``.
+    """
+    env = {k: v for k, v in os.environ.items() if k not in _SERVICE_ENV}
     return subprocess.Popen(
         [sys.executable, "-m", "swarmd", *args],
         stdout=subprocess.DEVNULL,
         stderr=stderr,
-        env=env,
+        env={**env, **(extra_env or {})},
         preexec_fn=_death_signal(),
     )
 
@@ -110,9 +120,7 @@ def _spawn_router(
         path = os.path.join(folder, "notify")
         notify.bind(path)
         notify.settimeout(0.2)
-        router = _spawn(
-            ["router", "--listen", endpoint], stderr, dict(os.environ, NOTIFY_SOCKET=path)
-        )
+        router = _spawn(["router", "--listen", endpoint], stderr, {"NOTIFY_SOCKET": path})
         procs.append(router)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -180,14 +188,12 @@ def run_live_demo(
             _spawn_router(endpoint, router_log, procs)
             world = ["world", "--swarm", swarm, "--nodes", str(nodes), "--connect", endpoint]
             procs.append(_spawn(world, others_log))
-            node_env = None
             if sized := swarm_size_env(nodes):
-                node_env = dict(os.environ, **sized)
                 settings = ", ".join(f"{k}={v}" for k, v in sized.items())
                 out.write(f"swarmd demo: {nodes} nodes exceed the firmware's limits: {settings}\n")
             for addr in range(1, nodes + 1):
                 node = ["run", "--address", str(addr), "--swarm", swarm, "--connect", endpoint]
-                procs.append(_spawn(node, others_log, node_env))
+                procs.append(_spawn(node, others_log, sized))
             out.write(
                 f"swarmd demo: router on {endpoint}, world and {nodes} nodes in swarm {swarm!r}, "
                 f"ranging for {duration_s:g} s once all are up\n"

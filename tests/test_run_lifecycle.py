@@ -246,3 +246,29 @@ def test_a_second_world_of_one_swarm_refuses_to_start() -> None:
         for proc in (world, router):
             proc.kill()
             proc.communicate()
+
+
+def test_a_demo_run_as_a_service_keeps_systemds_notifications_to_itself(tmp_path: Path) -> None:
+    """Under systemd the demo inherits $NOTIFY_SOCKET; its world and nodes must not, or with
+    NotifyAccess=all their READY=1 and STATUS= lines would speak for the demo."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as service_socket:
+        path = str(tmp_path / "notify")
+        service_socket.bind(path)
+        service_socket.settimeout(0.2)
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        env = dict(os.environ, NOTIFY_SOCKET=path, WATCHDOG_USEC="2000000")
+        demo = subprocess.Popen(
+            [sys.executable, "-m", "swarmd", "demo", "--nodes", "2", "--duration", "2",
+             "--listen", endpoint, "--plot", str(tmp_path / "demo.png")],
+            stdout=subprocess.PIPE, env=env, start_new_session=True,
+        )  # fmt: skip
+        received = []
+        try:
+            while demo.poll() is None:
+                with contextlib.suppress(TimeoutError):
+                    received.append(service_socket.recv(4096))
+        finally:
+            out = _finish(demo, 60.0)
+    assert demo.returncode == 0, out
+    assert "all pairs:" in out  # the nodes did come up and range
+    assert received == []
