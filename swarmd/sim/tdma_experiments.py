@@ -1,5 +1,8 @@
 """Seed 003's TDMA results in the slot-level simulator: Table III, Fig. 13-14, Fig. 16.
 
+``tdma-fairness`` sets Table III's 1000-node schedules beside the central reference
+packings of :mod:`swarmd.sim.tdma_packing`: what LN_sS rewards, and who holds the slots.
+
 Every run drives one :class:`~swarmd.mac.tdma.TdmaNode` per node over the
 idealised slotted medium of :mod:`swarmd.sim.tdma_slots`, and every final
 schedule is checked by :func:`~swarmd.sim.tdma_check.check_schedule` from the
@@ -149,6 +152,11 @@ class ScaleJob:
     frames: int
 
 
+def layout_seed(seed: int, nodes: int, run: int) -> int:
+    """The seed of run ``run``'s layout (and simulation) at ``nodes`` nodes, for a base seed."""
+    return seed * 100_000 + nodes * 100 + run
+
+
 def scale_positions(nodes: int, seed: int) -> dict[int, tuple[float, float]]:
     """``nodes`` uniformly random in the 50 m x 50 m arena (Fig. 8, Fig. 11)."""
     rng = random.Random(seed)
@@ -190,7 +198,7 @@ def tdma_scalability(runs: int, seed: int, quick: bool, progress: bool) -> Outco
     runs = 1 if quick else runs
     modes = [Contention.PRIORITY, Contention.PAPER]
     jobs = [
-        ScaleJob(n, mode, seed * 100_000 + n * 100 + r, MAX_FRAMES)
+        ScaleJob(n, mode, layout_seed(seed, n, r), MAX_FRAMES)
         for n in sizes
         for mode in modes
         # The literal rule at 1000 nodes is the slowest case and never settles: 10 runs.
@@ -374,9 +382,7 @@ def tdma_fairness(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
     runs = 1 if quick else runs
     rules: list[PackingRule | None] = [None, *FAIRNESS_RULES]
     jobs = [
-        FairnessJob(nodes, seed * 100_000 + nodes * 100 + r, rule)
-        for rule in rules
-        for r in range(runs)
+        FairnessJob(nodes, layout_seed(seed, nodes, r), rule) for rule in rules for r in range(runs)
     ]
     results = run_parallel(run_fairness, jobs, progress, "tdma-fairness")
     rows: list[Row] = []

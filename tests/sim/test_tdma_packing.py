@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from swarmd.sim.tdma_check import check_schedule, fair_share_threshold, slot_shares, unit_disk_links
-from swarmd.sim.tdma_experiments import FAIRNESS_RULES, SLOT_S, scale_positions
+from swarmd.sim.tdma_experiments import FAIRNESS_RULES, SLOT_S, layout_seed, scale_positions
 from swarmd.sim.tdma_packing import PackingRule, greedy_packing
 
 # A line 1 - 2 - 3 - 4, 4 m apart, range 5 m: 1 and 4 are three hops apart.
@@ -58,7 +58,7 @@ def test_every_packing_is_conflict_free_and_the_caps_hold(seed: int) -> None:
 
 def test_at_1000_nodes_the_bar_takes_a_packing_that_starves_the_median_node() -> None:
     """The claim of docs/experiments.md § tdma-fairness, on tdma-scalability's first layout."""
-    positions = scale_positions(1000, 1 * 100_000 + 1000 * 100)
+    positions = scale_positions(1000, layout_seed(1, 1000, 0))
     links = unit_disk_links(positions, 5.0)
 
     def figures(rule: PackingRule) -> tuple[float, float, float]:
