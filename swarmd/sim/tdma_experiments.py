@@ -192,6 +192,16 @@ def run_scale(job: ScaleJob) -> dict[str, Any]:
     }
 
 
+def _checked_runs(results: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    """How many runs' final schedules passed each of the independent checker's tests."""
+    return {
+        "runs": len(results),
+        "conflict_free_runs": sum(1 for r in results if not r["conflicts"]),
+        "own_slot_kept_runs": sum(1 for r in results if not r["missing_own"]),
+        "maximal_runs": sum(1 for r in results if not r["idle_nodes"]),
+    }
+
+
 def tdma_scalability(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
     """Seed 003 Table III / Fig. 9-11: 10, 100, 1000 nodes in 50 m x 50 m, 5 m, 3 ms slots."""
     sizes = [10, 100] if quick else [10, 100, 1000]
@@ -223,11 +233,8 @@ def tdma_scalability(runs: int, seed: int, quick: bool, progress: bool) -> Outco
                 {
                     "N_Nodes": n,
                     "contention": mode.value,
-                    "runs": len(mine),
+                    **_checked_runs(mine),
                     "settled_runs": len(settled),
-                    "conflict_free_runs": sum(1 for r in mine if not r["conflicts"]),
-                    "own_slot_kept_runs": sum(1 for r in mine if not r["missing_own"]),
-                    "maximal_runs": sum(1 for r in mine if not r["idle_nodes"]),
                     "N_Frame_cy": n,
                     "N_Neighbors": neighbours,
                     "Density": n * math.pi * RANGE_M**2 / ARENA_M**2,
@@ -398,10 +405,7 @@ def tdma_fairness(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
             {
                 "scheduler": name,
                 "N_Nodes": nodes,
-                "runs": len(mine),
-                "conflict_free_runs": sum(1 for r in mine if not r["conflicts"]),
-                "own_slot_kept_runs": sum(1 for r in mine if not r["missing_own"]),
-                "maximal_runs": sum(1 for r in mine if not r["idle_nodes"]),
+                **_checked_runs(mine),
                 "N_Neighbors": neighbours,
                 "Avg_sS": avg_ss,
                 "LN_sS": ln_ss,
