@@ -202,7 +202,7 @@ FIG13_TDMA_PAPER_SLOT_MS = 2.4
 def fig13_density(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
     """Seed 000 Fig. 13: SRv2 vs SRv1 vs DS-TWR, 5..25 static drones, U[40, 80] ms, k = 4.
 
-    Then SRv2 over TDMA (issue 5): n fully connected nodes in n slots of
+    Then SRv2 over TDMA (seed 003): n fully connected nodes in n slots of
     :data:`FIG13_TDMA_SLOT_MS` (and at 25 nodes of :data:`FIG13_TDMA_PAPER_SLOT_MS`),
     each sending in its own slot of both cycles (two per frame of 2n slots: mean period
     n × slot), beside SRv2 over random access at the same mean period (U[2/3, 4/3] ×
