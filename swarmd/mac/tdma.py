@@ -63,7 +63,9 @@ heard nobody takes every slot then) and allocates from frame 2:
    wins, then the one with fewer send slots, then the higher ID (Eq. (1)'s
    order); the key is the mean number of 2-hop neighbours that also have each of
    the node's candidate slots (×16, rounded), so the nodes that block the fewest
-   others take first, which packs the slots tighter.
+   others take first, which packs the slots tighter. :attr:`Contention.FAIR`
+   compares the send-set sizes first, then the keys: fewer slots in total, shared
+   more evenly.
 3. **Siblings** split shdS by a deterministic rule: sort cS ascending and the
    siblings (the node included) by *descending* ID; the slot at rank ``r`` of cS
    goes to sibling ``r mod m``; a node takes the slots it is given that are in
@@ -232,6 +234,10 @@ class Contention(StrEnum):
     PAPER = "paper"
     #: A total order: smaller key, then fewer send slots, then higher ID.
     PRIORITY = "priority"
+    #: The same order with the send slots first: fewer send slots, then smaller key, then
+    #: higher ID. Slots go to whoever holds the fewest: a fairer schedule with fewer in
+    #: total (docs/experiments.md § tdma-fairness).
+    FAIR = "fair"
 
 
 # --- slot sets ------------------------------------------------------------------------------
@@ -592,9 +598,10 @@ def allocate(
     if not candidates:
         return 0
     paper = contention is Contention.PAPER
+    fair = contention is Contention.FAIR
     shd = candidates
     siblings = [node]
-    mine = (key, card, -node)
+    mine = (card, key, -node) if fair else (key, card, -node)
     for q, cq, card_q, key_q in peers:
         if cq == candidates:
             siblings.append(q)
@@ -605,7 +612,7 @@ def allocate(
         if paper:
             if candidates & ~cq:  # our cS is not a subset of theirs (line 13)
                 shd &= ~overlap
-        elif (key_q, card_q, -q) < mine:
+        elif ((card_q, key_q, -q) if fair else (key_q, card_q, -q)) < mine:
             shd &= ~overlap
     if len(siblings) == 1:
         return shd

@@ -324,8 +324,9 @@ FAIRNESS_RULES = (
     PackingRule("degree", capped=True),
     PackingRule("random", capped=True),
 )
-#: The distributed scheduler's row.
-SWARMD = "swarmd (distributed)"
+#: The distributed scheduler's rows: its default rule, and the one that puts fewer send
+#: slots first.
+DISTRIBUTED = (Contention.PRIORITY, Contention.FAIR)
 FAIRNESS_NODES = 1000
 #: The per-run figures of how evenly the slots are shared, averaged over the runs.
 SHARE_FIGURES = ("median", "p10", "p90", "max", "jain", "top5_share", "above_fair_share")
@@ -333,24 +334,36 @@ SHARE_FIGURES = ("median", "p10", "p90", "max", "jain", "top5_share", "above_fai
 LORENZ_POINTS = 101
 
 
+Scheduler = PackingRule | Contention
+
+
+def scheduler_name(scheduler: Scheduler) -> str:
+    if isinstance(scheduler, Contention):
+        return f"swarmd, {scheduler.value} contention"
+    return scheduler.name
+
+
 @dataclass(frozen=True)
 class FairnessJob:
     nodes: int
     seed: int
-    #: None: the distributed scheduler, as in tdma-scalability.
-    rule: PackingRule | None
+    #: A contention rule: the distributed scheduler with it (as in tdma-scalability).
+    scheduler: Scheduler
 
 
 def run_fairness(job: FairnessJob) -> dict[str, Any]:
     """One layout, one scheduler: the final schedule's totals and how evenly it shares them."""
     positions = scale_positions(job.nodes, job.seed)
-    if job.rule is None:
-        config = TdmaConfig(n_slots=job.nodes, slot_s=SLOT_S)
+    if isinstance(job.scheduler, Contention):
+        config = TdmaConfig(n_slots=job.nodes, slot_s=SLOT_S, contention=job.scheduler)
         run = SlotSimulation(config, positions, RANGE_M, seed=job.seed).run(MAX_FRAMES)
         schedule = run.schedule()
+        settled = settled_frame(run.frames)
     else:
         links = unit_disk_links(positions, RANGE_M)
-        schedule = greedy_packing(links, job.nodes, job.rule, np.random.default_rng(job.seed))
+        rng = np.random.default_rng(job.seed)
+        schedule = greedy_packing(links, job.nodes, job.scheduler, rng)
+        settled = None
     report = check_schedule(positions, RANGE_M, schedule, n_slots=job.nodes)
     shares = report.shares
     return {
@@ -368,6 +381,7 @@ def run_fairness(job: FairnessJob) -> dict[str, Any]:
         "jain": shares.jain,
         "top5_share": shares.top5_share,
         "counts": sorted(len(slots) for slots in schedule.values()),
+        "settled_frame": settled,
     }
 
 
@@ -387,17 +401,20 @@ def tdma_fairness(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
     """
     nodes = 100 if quick else FAIRNESS_NODES
     runs = 1 if quick else runs
-    rules: list[PackingRule | None] = [None, *FAIRNESS_RULES]
+    schedulers: list[Scheduler] = [*DISTRIBUTED, *FAIRNESS_RULES]
     jobs = [
-        FairnessJob(nodes, layout_seed(seed, nodes, r), rule) for rule in rules for r in range(runs)
+        FairnessJob(nodes, layout_seed(seed, nodes, r), scheduler)
+        for scheduler in schedulers
+        for r in range(runs)
     ]
     results = run_parallel(run_fairness, jobs, progress, "tdma-fairness")
     rows: list[Row] = []
     lorenz_curves: dict[str, list[float]] = {}
     t_cycle = SLOT_S * nodes
-    for rule in rules:
-        name = SWARMD if rule is None else rule.name
-        mine = [res for job, res in zip(jobs, results, strict=True) if job.rule == rule]
+    for scheduler in schedulers:
+        name = scheduler_name(scheduler)
+        mine = [res for job, res in zip(jobs, results, strict=True) if job.scheduler == scheduler]
+        settled = [r["settled_frame"] for r in mine if r["settled_frame"] is not None]
         neighbours = _mean([r["neighbors"] for r in mine])
         avg_ss = _mean([r["send_slots"] for r in mine])
         ln_ss = (1 + neighbours) * avg_ss / t_cycle
@@ -412,6 +429,8 @@ def tdma_fairness(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
                 "LN_sS_at_least_90pct": ln_ss >= 0.9 / SLOT_S,
                 "neighborhood_usage": _mean([r["usage"] for r in mine]),
                 **{key: _mean([r[key] for r in mine]) for key in SHARE_FIGURES},
+                # The distributed rows: Table III's Avg_Frames, as in tdma-scalability.
+                "Avg_Frames": _mean_or_none([max(1, f - 1) for f in settled]),
             }
         )
         lorenz_curves[name] = lorenz(mine[0]["counts"])
@@ -436,9 +455,10 @@ def plot_fairness(rows: list[Row], series: dict[str, Any], path: Path) -> None:
         ax.annotate(f"{label}, median {r['median']:.2g}", (r["jain"], r["LN_sS"]),
                     textcoords="offset points", xytext=(7, -11 if k % 2 else 4),
                     fontsize=7)  # fmt: skip
-    ours = by_name[SWARMD]
-    ax.plot(ours["jain"], ours["LN_sS"], "*", ms=16, color="tab:red",
-            label=f"swarmd, distributed (median {ours['median']:.2g})")  # fmt: skip
+    for contention, colour in zip(DISTRIBUTED, ("tab:red", "tab:orange"), strict=True):
+        ours = by_name[scheduler_name(contention)]
+        ax.plot(ours["jain"], ours["LN_sS"], "*", ms=16, color=colour,
+                label=f"{ours['scheduler']} (median {ours['median']:.2g})")  # fmt: skip
     ax.axhline(0.9 / SLOT_S, color="black", ls=":", lw=1, label="acceptance: 90 % of 1/t_slot")
     paper = series.get("paper", {})
     if "LN_sS" in paper:
@@ -452,7 +472,9 @@ def plot_fairness(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     ax.legend(fontsize=7, loc="lower left")
     share = [k / (LORENZ_POINTS - 1) for k in range(LORENZ_POINTS)]
     curves = series["lorenz_run0"]
-    for name, colour in ((SWARMD, "tab:red"), (PackingRule("degree").name, "tab:blue"),
+    for name, colour in ((scheduler_name(Contention.PRIORITY), "tab:red"),
+                         (scheduler_name(Contention.FAIR), "tab:orange"),
+                         (PackingRule("degree").name, "tab:blue"),
                          (PackingRule("random").name, "tab:purple"),
                          (PackingRule("degree", capped=True).name, "tab:green")):  # fmt: skip
         ax2.plot(share, curves[name], "-", color=colour, label=name)

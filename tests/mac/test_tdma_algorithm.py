@@ -162,3 +162,14 @@ def test_priority_order_ties() -> None:
     assert slots_of(allocate(6, cs_b, 3, 7, [(5, cs_a, 2, 7)])) == (3,)
     assert slots_of(allocate(5, cs_a, 2, 7, [(6, cs_b, 2, 7)])) == (1,)
     assert slots_of(allocate(6, cs_b, 2, 7, [(5, cs_a, 2, 7)])) == (2, 3)
+
+
+def test_fair_order_puts_the_send_slots_before_the_key() -> None:
+    """Node 5 has the smaller key, node 6 fewer send slots: the shared slot 2 goes to 5 by
+    priority and to 6 by fairness, and in each mode exactly one of them takes it."""
+    cs_a, cs_b = mask_of({1, 2}), mask_of({2, 3})
+    for mode, winner in ((Contention.PRIORITY, 5), (Contention.FAIR, 6)):
+        a = allocate(5, cs_a, 4, 10, [(6, cs_b, 2, 30)], mode)
+        b = allocate(6, cs_b, 2, 30, [(5, cs_a, 4, 10)], mode)
+        assert not a & b, mode
+        assert (2 in slots_of(a), 2 in slots_of(b)) == (winner == 5, winner == 6), mode

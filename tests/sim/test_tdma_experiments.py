@@ -53,7 +53,8 @@ def test_multihop_quick(tmp_path: Path) -> None:
 
 def test_fairness_quick(tmp_path: Path) -> None:
     rows = {str(r["scheduler"]): r for r in _rows("tdma-fairness", tmp_path)}
-    assert next(iter(rows)) == "swarmd (distributed)" and len(rows) == 9
+    assert list(rows)[:2] == ["swarmd, priority contention", "swarmd, fair contention"]
+    assert len(rows) == 10
     for row in rows.values():
         assert row["conflict_free_runs"] == row["own_slot_kept_runs"] == row["runs"] == 1
         assert 0 < float(row["jain"]) <= 1  # type: ignore[arg-type]
@@ -62,7 +63,7 @@ def test_fairness_quick(tmp_path: Path) -> None:
     assert rows["degree, capped"]["above_fair_share"] == 0
     assert rows["random, capped"]["above_fair_share"] == 0
     doc = json.loads((tmp_path / "result.json").read_text())
-    curve = doc["series"]["lorenz_run0"]["swarmd (distributed)"]
+    curve = doc["series"]["lorenz_run0"]["swarmd, fair contention"]
     assert len(curve) == 101 and curve[0] == 0 and curve[-1] == 1
 
 

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from swarmd.mac.tdma import TdmaConfig
+from swarmd.mac.tdma import Contention, TdmaConfig
 from swarmd.sim.tdma_check import check_schedule, unit_disk_links, within_two_hops
 from swarmd.sim.tdma_slots import SlotSimulation, settled_frame
 
@@ -31,9 +31,15 @@ def test_checker_finds_one_and_two_hop_conflicts() -> None:
     assert check_schedule(positions, 5.0, {1: [2], 2: [2]}).missing_own == (1,)
 
 
-def run(positions: dict[int, tuple[float, float]], frames: int = 30, **kw: object) -> None:
+def run(
+    positions: dict[int, tuple[float, float]],
+    frames: int = 30,
+    contention: Contention = Contention.PRIORITY,
+    **kw: object,
+) -> None:
     n = max(positions)
-    sim = SlotSimulation(TdmaConfig(n_slots=n), positions, 5.0, **kw)  # type: ignore[arg-type]
+    config = TdmaConfig(n_slots=n, contention=contention)
+    sim = SlotSimulation(config, positions, 5.0, **kw)  # type: ignore[arg-type]
     result = sim.run(frames)
     settled = settled_frame(result.frames)
     assert settled is not None and settled < frames - 2
@@ -49,12 +55,15 @@ def run(positions: dict[int, tuple[float, float]], frames: int = 30, **kw: objec
     n=st.integers(2, 24),
     size=st.floats(4.0, 25.0),
     seed=st.integers(0, 10_000),
+    contention=st.sampled_from([Contention.PRIORITY, Contention.FAIR]),
 )
-def test_random_graphs_converge_conflict_free(n: int, size: float, seed: int) -> None:
+def test_random_graphs_converge_conflict_free(
+    n: int, size: float, seed: int, contention: Contention
+) -> None:
     """Random positions in a square of ``size`` m with 5 m range: sparse to multi-hop."""
     rng = random.Random(seed)
     positions = {i: (rng.uniform(0, size), rng.uniform(0, size)) for i in range(1, n + 1)}
-    run(positions)
+    run(positions, contention=contention)
 
 
 def test_drifting_clocks_stay_in_their_slots() -> None:
