@@ -206,7 +206,7 @@ def tdma_scalability(runs: int, seed: int, quick: bool, progress: bool) -> Outco
     """Seed 003 Table III / Fig. 9-11: 10, 100, 1000 nodes in 50 m x 50 m, 5 m, 3 ms slots."""
     sizes = [10, 100] if quick else [10, 100, 1000]
     runs = 1 if quick else runs
-    modes = [Contention.PRIORITY, Contention.PAPER]
+    modes = [Contention.PRIORITY, Contention.FAIR, Contention.PAPER]
     jobs = [
         ScaleJob(n, mode, layout_seed(seed, n, r), MAX_FRAMES)
         for n in sizes
@@ -282,22 +282,24 @@ def plot_scalability(rows: list[Row], series: dict[str, Any], path: Path) -> Non
     ax.legend()
     sizes = sorted({r["N_Nodes"] for r in rows})
     xs = range(len(sizes))
-    for offset, mode, colour in ((-0.27, "priority", "tab:red"), (0.0, "paper", "tab:orange")):
+    width = 0.2
+    bars = ((-0.3, "priority", "tab:red"), (-0.1, "fair", "gold"), (0.1, "paper", "tab:orange"))
+    for offset, mode, colour in bars:
         pts = {r["N_Nodes"]: r for r in rows if r["contention"] == mode}
-        ax2.bar([x + offset for x in xs], [pts[n]["Avg_Frames"] or 0.0 for n in sizes], 0.27,
+        ax2.bar([x + offset for x in xs], [pts[n]["Avg_Frames"] or 0.0 for n in sizes], width,
                 yerr=[pts[n]["Std_Frames"] for n in sizes], color=colour,
                 label=f"swarmd, {mode} contention")  # fmt: skip
-        ax3.bar([x + offset for x in xs], [pts[n]["LN_sS"] for n in sizes], 0.27, color=colour,
+        ax3.bar([x + offset for x in xs], [pts[n]["LN_sS"] for n in sizes], width, color=colour,
                 label=f"swarmd, {mode} contention")  # fmt: skip
         for x, n in zip(xs, sizes, strict=True):
             if pts[n]["Avg_Frames"] is None:
                 ax2.annotate("did not settle", (x + offset, 0.5), rotation=90, ha="center",
                              va="bottom", fontsize=7)  # fmt: skip
     paper = {r["N_Nodes"]: r["paper"] for r in rows}
-    ax2.bar([x + 0.27 for x in xs], [paper[n]["Avg_Frames"] for n in sizes], 0.27,
+    ax2.bar([x + 0.3 for x in xs], [paper[n]["Avg_Frames"] for n in sizes], width,
             yerr=[paper[n]["Std_Frames"] for n in sizes], color="tab:gray",
             label="seed 003 Table III")  # fmt: skip
-    ax3.bar([x + 0.27 for x in xs], [paper[n]["LN_sS"] for n in sizes], 0.27, color="tab:gray",
+    ax3.bar([x + 0.3 for x in xs], [paper[n]["LN_sS"] for n in sizes], width, color="tab:gray",
             label="seed 003 Table III")  # fmt: skip
     ax3.axhline(0.9 / SLOT_S, color="black", ls=":", lw=1, label="90 % of 1/t_slot")
     for a, title in ((ax2, "frames to converge (Avg_Frames)"), (ax3, "LN_sS (slots/s)")):

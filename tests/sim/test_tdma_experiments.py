@@ -20,7 +20,8 @@ def _rows(name: str, out: Path) -> list[dict[str, object]]:
 def test_scalability_quick(tmp_path: Path) -> None:
     rows = _rows("tdma-scalability", tmp_path)
     assert {(r["N_Nodes"], r["contention"]) for r in rows} == {
-        (10, "priority"), (10, "paper"), (100, "priority"), (100, "paper"),
+        (10, "priority"), (10, "fair"), (10, "paper"),
+        (100, "priority"), (100, "fair"), (100, "paper"),
     }  # fmt: skip
     for row in rows:
         assert row["conflict_free_runs"] == row["own_slot_kept_runs"] == row["runs"] == 1
