@@ -889,7 +889,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--realtime", type=int, default=None, metavar="PRIO",
         help="daemon: run the world and the nodes with --realtime PRIO (SCHED_RR; needs "
-        "root); the routers and the bench's subscriber stay in the normal class",
+        "root); the routers too with --realtime-routers, the bench's subscriber never",
     )  # fmt: skip
     p.add_argument(
         "--realtime-routers", action="store_true",
