@@ -7,19 +7,20 @@ so dashboards need nothing from swarmd but those schemas.
 
 Key space, for swarm ``<swarm>`` and node ``<node>`` (its decimal address):
 
-=====================================  ===========================================
-``swarmd/<swarm>/<node>/range``        every distance as it is computed
-``swarmd/<swarm>/<node>/neighbors``    about once a second
-``swarmd/<swarm>/<node>/relpose``      EKF estimates per peer (estimation enabled)
-``swarmd/<swarm>/<node>/tdma``         own slots and schedule view (TDMA enabled)
-``swarmd/<swarm>/<node>/health``       about once a second
-``swarmd/<swarm>/<node>/alive``        liveliness token
-``swarmd/<swarm>/<node>/status``       queryable: config summary, uptime, counters
-``swarmd/<swarm>/world/truth``         ground truth of a virtual world, ~10 Hz
-``swarmd/<swarm>/world/stats``        queryable: the world's counters
-``swarmd/<swarm>/world/alive``         liveliness token of the world process
-``swarmd/<swarm>/world/medium/**``     the virtual radio medium's own traffic
-=====================================  ===========================================
+=======================================  ===========================================
+``swarmd/<swarm>/<node>/range``          every distance as it is computed
+``swarmd/<swarm>/<node>/neighbors``      about once a second
+``swarmd/<swarm>/<node>/relpose``        EKF estimates per peer (estimation enabled)
+``swarmd/<swarm>/<node>/tdma``           own slots and schedule view (TDMA enabled)
+``swarmd/<swarm>/<node>/health``         about once a second
+``swarmd/<swarm>/<node>/alive``          liveliness token
+``swarmd/<swarm>/<node>/status``         queryable: config summary, uptime, counters
+``swarmd/<swarm>/world/truth``           ground truth of a virtual world, ~10 Hz
+``swarmd/<swarm>/world/stats``           queryable: the world's counters
+``swarmd/<swarm>/world/alive``           liveliness token of the world process
+``swarmd/<swarm>/world/medium/**``       the virtual radio medium's own traffic
+``swarmd/<swarm>/world/control/clock``   queryable: fault injection (off by default)
+=======================================  ===========================================
 """
 
 from __future__ import annotations
@@ -82,7 +83,9 @@ class NeighborEntry(BaseModel):
     last_heard: float | None = _f("Unix time the neighbour was last heard, s")
     frames_received: int = _f("frames received from it", ge=0)
     distances: int = _f("distances computed with it", ge=0)
-    period_s: float = _f("its observed transmission period, s")
+    period_s: float = _f(
+        "its observed transmission period, s (adaptive schedule: the period asked of it)"
+    )
     distance_m: float | None = _f("the last distance to it, m")
 
 
@@ -145,7 +148,9 @@ class TdmaPayload(_NodePayload):
     converged: bool = _f("no candidate left and the send slots did not change this frame")
     root: int = _f("the node whose frame timing this node follows (itself: a root)")
     neighbors: list[TdmaNeighborEntry] = _f("the 2-hop schedule view, by address")
-    late_tx: int = _f("slot transmissions handed to the radio after their slot time", ge=0)
+    late_tx: int = _f(
+        "planned slot transmissions dropped: the loop reached them after their slot", ge=0
+    )
 
 
 class BackendHealthPayload(BaseModel):
@@ -193,7 +198,7 @@ class StatusPayload(_NodePayload):
 class TruthPayload(_Payload):
     """``swarmd/<swarm>/world/truth``: positions of every node in a virtual world, m."""
 
-    node: Literal["world"] = _f("always 'world'", default="world")
+    node: Literal["world"] = _f("always 'world'")
     positions: dict[str, tuple[float, float, float]] = _f(
         "node address (decimal string) -> [x, y, z] position, m"
     )
@@ -243,20 +248,21 @@ class FormationStats(BaseModel):
 class WorldStatsPayload(_Payload):
     """Reply of the ``swarmd/<swarm>/world/stats`` queryable: what the medium did so far."""
 
-    node: Literal["world"] = _f("always 'world'", default="world")
+    node: Literal["world"] = _f("always 'world'")
     version: str = _f("swarmd version")
     uptime_s: float = _f("seconds since the world started")
     members: list[int] = _f("nodes in the world now (they receive), ascending")
     counters: dict[str, int] = _f(
         "requests, transmitted, late, busy, too-long, unknown-node, soft_moved, deliveries, "
-        "air_published, bundles_published, publish_errors, joined, left, truth_published"
+        "air_published, bundles_published, publish_errors, joined, left, truth_published, "
+        "odometry_published"
     )
     losses: dict[str, int] = _f(
         "receptions lost, by reason: half-duplex, collision, per, random-loss"
     )
     malformed: dict[str, int] = _f("TX requests that could not be parsed, by reason")
     formation: FormationStats | None = _f(
-        "the formation's followers (a world flying a formation; absent otherwise)", default=None
+        "the formation's followers (a world flying a formation; null otherwise)", default=None
     )
 
 

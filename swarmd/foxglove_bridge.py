@@ -16,8 +16,8 @@ topic              schema                      what
                                                sent and received per second
 ``/health``        ``swarmd.health``           each node's health payload, as published
 ``/nodes``         ``swarmd.foxglove.Nodes``   one row per node, once a second (a table)
-``/relpose``,      JSON (``/relpose``: the     the nodes' payloads as published (``tdma`` once
-``/tdma``          payload, ``relpose.json``)  nodes publish it)
+``/relpose``,      JSON, ``swarmd.relpose``,   the nodes' payloads as published, once they
+``/tdma``          ``swarmd.tdma``             publish them
 =================  ==========================  ===============================================
 
 zenoh callbacks put samples on a queue; one bridge thread folds them into a
@@ -37,7 +37,7 @@ from typing import Any, TextIO
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from swarmd.api import HealthPayload, RangePayload
+from swarmd.api import PAYLOADS, HealthPayload, RangePayload
 from swarmd.observe import LiveState, NodeRow, Sample, observe, parse_key
 
 #: Node colours (RGB, 0..1), by address modulo their number: matplotlib's tab10.
@@ -61,7 +61,7 @@ class RangeSample(_Json):
     peer: int = Field(description="the node it is to")
     pair: str = Field(description='"<node>-<peer>", one field to filter a Plot series on')
     distance_m: float = Field(description="distance, m")
-    kind: str = Field(description="regular or compensatory")
+    kind: str = Field(description="regular, compensatory or onboard")
     truth_m: float | None = Field(description="true distance from the world's truth, m")
     error_m: float | None = Field(description="distance_m - truth_m, m")
 
@@ -136,13 +136,17 @@ class Bridge:
         elif isinstance(payload, dict):  # a reserved leaf: relpose or tdma
             parsed = parse_key(sample.key, self.state.swarm)
             leaf = "" if parsed is None else parsed[1]
+            model = PAYLOADS.get(leaf)
+            if model is None:
+                return
             channel = self._raw.get(leaf)
-            if channel is None:
+            if channel is None:  # advertised once a node publishes the leaf
                 import foxglove
 
                 channel = self._raw[leaf] = foxglove.Channel(
-                    f"/{leaf}", message_encoding="json", context=self.context
-                )
+                    f"/{leaf}", schema=_schema(f"swarmd.{leaf}", model), message_encoding="json",
+                    context=self.context,
+                )  # fmt: skip
             channel.log(sample.payload, log_time=ns)
 
     def _log_rates(self, h: HealthPayload, ns: int) -> None:

@@ -156,14 +156,34 @@ def medium_messages(data: bytes) -> None:
 
 
 def tdma_block(data: bytes) -> None:
-    """The TDMA block of a ranging message (slot sets, relayed states)."""
+    """The TDMA block of a ranging message (slot sets, relayed states), and what it leads to.
+
+    A decoded block is then heard by a scheduler for four frames, as its sender's block
+    or the answer of a neighbour; every block that scheduler plans must still encode
+    (a block that decodes yet makes our own next block unsendable stops a node).
+    """
     from swarmd.mac import tdma
 
     try:
-        tdma.decode_block(data)
+        block = tdma.decode_block(data)
     except wire.DecodeError as exc:
         if exc.reason not in tdma.BLOCK_REASONS:
             raise PropertyViolation(f"unregistered reason {exc.reason!r}") from None
+        return
+    node = tdma.TdmaNode(5, tdma.TdmaConfig(n_slots=16, listen_frames=0), 0.0)
+    for _ in range(4):
+        start = node.frame_start
+        node.receive(start + 0.001, block.sender, block)
+        node.handle_timer(node.get_timer())
+        node.events()
+        for tx in node.transmissions(node.frame_start, node.get_timer()):
+            try:
+                node.block(tx.start, tx)
+            except ValueError as exc:
+                raise PropertyViolation(f"our own block does not encode: {exc}") from None
+    unknown = set(node.counters.rejected) - tdma.BLOCK_REASONS
+    if unknown:
+        raise PropertyViolation(f"unregistered reasons {sorted(unknown)}")
 
 
 def estimation_blocks(data: bytes) -> None:
@@ -241,7 +261,8 @@ def _tdma_seeds() -> list[bytes]:
 
     own = tdma.NodeState(3, 1, 1, 7, 0b1010000, 0b100000000)
     block = tdma.TdmaBlock(tdma.BlockKind.OWN, 3, 100, 1, 1, 5, own=own)
-    return [tdma.encode_block(block)]
+    sync = tdma.TdmaBlock(tdma.BlockKind.SYNC, 3, 0, 1, 254, 7)  # one hop short of the limit
+    return [tdma.encode_block(block), tdma.encode_block(sync)]
 
 
 def _estimation_seeds() -> list[bytes]:

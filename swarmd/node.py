@@ -79,7 +79,8 @@ from swarmd.mac import wire
 from swarmd.mac.auth import AuthError, Keyring, Verifier, seal
 from swarmd.mac.dstwr import TS_MASK
 from swarmd.mac.events import DistanceMeasured
-from swarmd.mac.ranging import Selection, SwarmRanging
+from swarmd.mac.message import SenderState
+from swarmd.mac.ranging import TDMA_HEARS_DROPPED, Selection, SwarmRanging
 from swarmd.mac.schedule import PeriodKind
 from swarmd.mac.tdma import slots_of
 from swarmd.node_estimation import NodeEstimation
@@ -97,6 +98,9 @@ _LATE_TICKS: Final = round(LATE_TX_S * TICKS_PER_S)
 #: A delayed TX is "at its time" when on air within this of the instant asked for: the
 #: DW3000 schedules in units of 512 ticks (8 ns), ignoring the low 9 bits of the time.
 _AT_TIME_TICKS: Final = 512
+#: Frames handed over and awaiting their TX-done; beyond this the oldest are forgotten
+#: (a backend whose event queue overflowed lost their TX-done).
+_MAX_PENDING_TX: Final = 64
 
 log = logging.getLogger("swarmd.node")
 
@@ -508,11 +512,12 @@ class Node:
                 self.core.receive_frame(data, event.rx_ts, now)  # counts it as malformed
                 self._drain_core(now)
                 return
-            self.core.receive(msg, event.rx_ts, now)
+            dropped = self.core.receive(msg, event.rx_ts, now)
             self._drain_core(now, rx_arrival=arrival)  # its distances before its state
-            if self.tdma is not None and msg.tdma is not None:
+            heard = dropped is None or dropped in TDMA_HEARS_DROPPED
+            if self.tdma is not None and msg.tdma is not None and heard:
                 self.tdma.receive(event.rx_ts, msg.src, msg.tdma)
-            if self.estimation is not None:
+            if self.estimation is not None and dropped is None:
                 self.estimation.message(msg, now)
         elif isinstance(event, TxDone):
             pending = self._pending_tx.pop(event.handle, None)
@@ -559,23 +564,13 @@ class Node:
             return wait_s
         self.core.handle_timer(now)
         state = None if self.estimation is None else self.estimation.state_block(now)
-        block = self.tdma.block(tx)
-        if self._keyring is None:
-            msg = self.core.build_message(now, state=state, tdma=block)
-            frame = wire.encode(msg)
-        else:
-            assert self._counter is not None and self._next_seq is not None
-            msg = self.core.build_message(now, seq=self._next_seq, state=state, tdma=block)
-            self._counter.advance(msg.seq)
-            self._next_seq = msg.seq + 1
-            frame = seal(wire.encode(msg), self._keyring, self._wall())
+        seq, frame = self._frame(now, state, self.tdma.block(tx))
         at_ts = self.tdma.at_ts(tx)
         if self._tdma_soft and takes_soft_delayed_tx(self.backend):
             handle = self.backend.transmit(frame, at_ts, soft=True)  # type: ignore[call-arg]
         else:  # hard: too late for its slot, it is refused ("late" in tx_failed)
             handle = self.backend.transmit(frame, at_ts)
-        self._pending_tx[handle] = (msg.seq, at_ts)
-        self.frames_sent += 1
+        self._sent(handle, seq, at_ts)
         return wait_s
 
     def _publish_tdma(self) -> None:
@@ -615,15 +610,7 @@ class Node:
             return
         self.core.handle_timer(now)
         state = None if self.estimation is None else self.estimation.state_block(now)
-        if self._keyring is None:
-            msg = self.core.build_message(now, state=state)
-            frame = wire.encode(msg)
-        else:  # authenticated: the frame counter is the seq, continued across restarts
-            assert self._counter is not None and self._next_seq is not None
-            msg = self.core.build_message(now, seq=self._next_seq, state=state)
-            self._counter.advance(msg.seq)
-            self._next_seq = msg.seq + 1
-            frame = seal(wire.encode(msg), self._keyring, self._wall())
+        seq, frame = self._frame(now, state)
         at_ts = None
         radio_now = self.backend.radio_time() if self._tx_lead_s else None
         if radio_now is not None and deadline > now:
@@ -631,10 +618,29 @@ class Node:
             handle = self.backend.transmit(frame, at_ts, soft=True)  # type: ignore[call-arg]
         else:
             handle = self.backend.transmit(frame)
-        self._pending_tx[handle] = (msg.seq, at_ts)
-        if len(self._pending_tx) > 64:  # TX-done never came for the oldest: forget them
-            for stale in list(self._pending_tx)[:-64]:
-                del self._pending_tx[stale]
+        self._sent(handle, seq, at_ts)
+
+    def _frame(
+        self, now: float, state: SenderState | None, tdma: bytes | None = None
+    ) -> tuple[int, bytes]:
+        """The next message's sequence number and frame, sealed when the swarm has keys."""
+        if self._keyring is None:
+            msg = self.core.build_message(now, state=state, tdma=tdma)
+            return msg.seq, wire.encode(msg)
+        # Authenticated: the frame counter is the seq, continued across restarts.
+        assert self._counter is not None and self._next_seq is not None
+        msg = self.core.build_message(now, seq=self._next_seq, state=state, tdma=tdma)
+        self._counter.advance(msg.seq)
+        self._next_seq = msg.seq + 1
+        return msg.seq, seal(wire.encode(msg), self._keyring, self._wall())
+
+    def _sent(self, handle: int, seq: int, at_ts: int | None) -> None:
+        """Remember a handed-over frame until its TX-done (a bounded number of them)."""
+        pending = self._pending_tx
+        pending[handle] = (seq, at_ts)
+        if len(pending) > _MAX_PENDING_TX:  # TX-done never came for the oldest: forget them
+            for stale in list(pending)[:-_MAX_PENDING_TX]:
+                del pending[stale]
         self.frames_sent += 1
 
     # -- outputs -----------------------------------------------------------------------------
@@ -823,10 +829,14 @@ class Node:
             loop.call_soon_threadsafe(self._reply, query)
 
     def _reply(self, query: Any) -> None:
+        import zenoh
+
         try:
             # Reply on our own key: a wildcard query (*/status) gets one reply per node.
             query.reply(
-                key(self.config.swarm, self.address, "status"), self.status().model_dump_json()
+                key(self.config.swarm, self.address, "status"),
+                self.status().model_dump_json(),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
             )
         finally:
             query.drop()

@@ -26,6 +26,7 @@ says when a distance last corrected it (``updated``).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Final
 
@@ -41,8 +42,8 @@ __all__ = ["NodeEstimation"]
 
 #: Counter names, pre-registered so that a status reader sees zeros.
 _COUNTERS: Final = (
-    "odometry", "fused", "onboard_distances", "neighbor_states", "tracks_started",
-    "tracks_dropped",
+    "odometry", "odometry_rejected", "fused", "onboard_distances", "neighbor_states",
+    "tracks_started", "tracks_dropped",
 )  # fmt: skip
 
 
@@ -70,6 +71,10 @@ class NodeEstimation:
     def sensor(self, event: SensorEvent, now: float) -> RangePayload | None:
         """A backend sensor event; a ``range`` payload to publish for a fresh onboard distance."""
         if isinstance(event, Odometry):
+            if not all(map(math.isfinite, event.sender_state())):
+                # It would poison every filter and the state block of every message.
+                self.counters["odometry_rejected"] += 1
+                return None
             self._odometry = event
             self._odometry_at = now
             self.counters["odometry"] += 1
@@ -172,5 +177,7 @@ class NodeEstimation:
             **self.counters,
             "enabled": self.localizer is not None,
             "tracked": list(self.localizer.peers) if self.localizer is not None else [],
+            # Neighbour states not tracked: every one of [estimation] max_tracks in use.
+            "tracks_full": self.localizer.refused_full if self.localizer is not None else 0,
             "rejected": dict(self.rejected),
         }

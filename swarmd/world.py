@@ -381,6 +381,7 @@ class World:
         """The reply to ``swarmd/<swarm>/world/stats``."""
         return WorldStatsPayload(
             t=time.time(),
+            node="world",
             version=__version__,
             uptime_s=time.monotonic() - self._t0 if self._loop is not None else 0.0,
             members=sorted(self._members),
@@ -396,7 +397,11 @@ class World:
         try:
             if self._session is not None:
                 payload = self.stats_payload().model_dump_json()
-                query.reply(world_key(self.config.swarm, "stats"), payload)
+                query.reply(
+                    world_key(self.config.swarm, "stats"),
+                    payload,
+                    encoding=zenoh.Encoding.APPLICATION_JSON,
+                )
         finally:
             query.drop()
 
@@ -410,7 +415,9 @@ class World:
                 request = parse_clock_request(b"" if payload is None else payload.to_bytes())
                 clock, jump = apply_clock_request(self.clock(request.node), request, self.now())
             except ClockControlError as exc:
-                query.reply_err(json.dumps({"error": exc.reason}))
+                query.reply_err(
+                    json.dumps({"error": exc.reason}), encoding=zenoh.Encoding.APPLICATION_JSON
+                )
                 return
             retimed = self.jump_clock(request.node, clock)
             log.warning(
@@ -418,7 +425,11 @@ class World:
                 jump.node, jump.jump_ticks, jump.before_ticks, jump.after_ticks,
             )  # fmt: skip
             reply = jump.to_json(retimed=retimed)
-            query.reply(world_key(self.config.swarm, CLOCK_CONTROL_KEY), reply)
+            query.reply(
+                world_key(self.config.swarm, CLOCK_CONTROL_KEY),
+                reply,
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+            )
         finally:
             query.drop()
 
@@ -739,7 +750,9 @@ class World:
         if pub is None:
             return
         now = self.now()
-        payload = TruthPayload(t=time.time(), positions=self.truth(now), yaws=self.yaws(now))
+        payload = TruthPayload(
+            t=time.time(), node="world", positions=self.truth(now), yaws=self.yaws(now)
+        )
         try:
             pub.put(payload.model_dump_json(exclude_none=True))
         except zenoh.ZError:

@@ -207,6 +207,7 @@ def test_status_queryable_answers(swarm: Swarm) -> None:
     with zenoh.open(cfg) as session:
         replies = list(session.get(f"swarmd/{SWARM}/3/status", timeout=3.0))
     assert replies and replies[0].ok is not None
+    assert str(replies[0].ok.encoding) == "application/json"  # as every payload (zenoh-api.md)
     status = json.loads(replies[0].ok.payload.to_bytes())
     assert status["node"] == 3 and status["config"]["node"]["address"] == 3
     assert status["counters"]["frames_sent"] > 0

@@ -252,6 +252,7 @@ JUMPS = (2_000, -2_000, TICKS_PER_S // 4, -(TICKS_PER_S // 4))
 def _world_counters(session: zenoh.Session) -> dict[str, int]:
     replies = list(session.get(f"swarmd/{SWARM}/world/stats", timeout=5.0))
     assert replies and replies[0].ok is not None, replies
+    assert str(replies[0].ok.encoding) == "application/json"
     counters: dict[str, int] = json.loads(replies[0].ok.payload.to_bytes())["counters"]
     return counters
 

@@ -62,3 +62,16 @@ def test_ranging_target_detects_an_unaccounted_frame(monkeypatch: pytest.MonkeyP
             fuzz.ranging_receive(b"\x00")
     finally:
         fuzz._RX_NODE.clear()
+
+
+def test_tdma_target_follows_a_block_into_the_schedule_it_changes() -> None:
+    """A root 255 hops away once made every later block of ours unencodable."""
+    from swarmd.mac import tdma
+
+    far = tdma.TdmaBlock(tdma.BlockKind.SYNC, 3, 0, 1, 255, 7)
+    fuzz.tdma_block(tdma.encode_block(far))
+    node = tdma.TdmaNode(5, tdma.TdmaConfig(n_slots=16, listen_frames=0), 0.0)
+    near = tdma.TdmaBlock(tdma.BlockKind.SYNC, 3, 0, 1, 254, 7)
+    node.receive(0.001, 3, near)
+    node.handle_timer(node.get_timer())
+    assert node.root == 1  # the seed's block is followed: the target reaches the sync path

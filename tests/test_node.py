@@ -204,6 +204,29 @@ async def test_a_backend_with_a_tx_lead_gets_its_frames_that_far_ahead() -> None
     assert sum(lead > 0.015 * TICKS_PER_S for lead in leads) >= len(leads) // 2
 
 
+class _SilentRadio(_Radio):
+    """A radio that transmits but whose TX-done never arrives (its event queue overflowed)."""
+
+    def transmit(self, frame: bytes, at_ts: int | None = None) -> int:
+        self._handle += 1
+        self.sent += 1
+        return self._handle
+
+
+async def test_a_backend_that_never_confirms_leaves_at_most_64_frames_pending_in_tdma() -> None:
+    config = NodeConfig.model_validate(
+        {"node": {"address": 1}, "mac": "tdma", "tdma": {"n_slots": 2, "slot_ms": 5}}
+    )
+    radio = _SilentRadio(SwarmRanging(2), queue_wait_s=0.0)
+    node = Node(config, session=_Session(), backend=radio)
+    stop = asyncio.Event()
+    asyncio.get_running_loop().call_later(1.0, stop.set)
+    await asyncio.wait_for(node.run(stop), 6.0)
+    assert radio.sent > 100  # alone, it sends in both slots of both cycles
+    assert node.frames_sent == radio.sent
+    assert len(node._pending_tx) == 64
+
+
 async def test_the_outbox_puts_the_distances_of_one_loop_turn_in_one_burst() -> None:
     """Nodes of one process defer their range puts; they all go out at the next turn, in order."""
     loop = asyncio.get_running_loop()

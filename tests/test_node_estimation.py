@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 
 import pytest
 
 from swarmd.api import RangePayload, RelposePayload
-from swarmd.backends.base import Odometry, OnboardDistance, SensorEvent
+from swarmd.backends.base import Odometry, OnboardDistance, RxFrame, SensorEvent
 from swarmd.config import EstimationSection, NodeConfig
 from swarmd.mac import wire
 from swarmd.mac.events import DistanceMeasured, RangingKind
@@ -42,6 +43,23 @@ def test_the_state_block_is_the_mean_odometry_since_the_last_message_and_none_wh
     assert block is not None
     assert block.vx == pytest.approx(0.3) and block.height == 1.5
     assert est.state_block(0.06 + ON.odometry_max_age_s + 0.01) is None
+
+
+@pytest.mark.parametrize("config", [ON, EstimationSection()], ids=["estimation", "odometry only"])
+def test_non_finite_odometry_is_counted_and_changes_nothing(config: EstimationSection) -> None:
+    est = _estimation(config)
+    est.sensor(_odo(0.0, vx=0.2), 0.0)
+    est.message(_message(2, SenderState(0.0, 0.0, 0.0, 1.25)), 0.01)
+    est.sensor(_odo(0.02, vx=float("nan")), 0.02)
+    est.sensor(Odometry(0.03, 0.0, 0.0, float("inf"), 1.0), 0.03)
+    assert est.counters["odometry_rejected"] == 2 and est.counters["odometry"] == 1
+    block = est.state_block(0.04)
+    assert block is not None and block.vx == pytest.approx(0.2)
+    wire.encode(RangingMessage(1, 2, state=block))  # the next message still encodes
+    relpose = est.relpose(0.05)
+    if config.enabled:
+        assert relpose is not None and [e.peer for e in relpose.peers] == [2]
+        assert all(math.isfinite(e.x) and math.isfinite(e.y) for e in relpose.peers)
 
 
 def test_without_estimation_the_state_block_is_the_latest_odometry_and_no_relpose() -> None:
@@ -163,3 +181,23 @@ async def test_a_radio_that_ranges_onboard_silences_the_core_and_its_ranges_are_
     assert [(r["peer"], r["distance_m"], r["kind"], r["seq"]) for r in ranges] == [
         (2, 2.5, "onboard", None)]  # fmt: skip
     assert "swarmd/demo/1/relpose" not in session.entities  # estimation is off
+
+
+def test_only_messages_the_ranging_core_processed_reach_the_localizer() -> None:
+    """A frame under our own address, a duplicate, or one from a neighbour with no table."""
+    config = NodeConfig.model_validate(
+        {"node": {"address": 1}, "estimation": {"enabled": True}, "ranging": {"max_neighbors": 1}}
+    )
+    node = Node(config, session=_Session(), backend=_Radio(SwarmRanging(2), queue_wait_s=0.0))
+    still = SenderState(0.0, 0.0, 0.0, 1.0)
+    frames = [
+        RangingMessage(1, 5, state=still),  # someone using our address
+        RangingMessage(2, 5, state=still),  # the one neighbour a table is left for
+        RangingMessage(2, 5, state=still),  # the same frame again
+        RangingMessage(3, 5, state=still),  # no table left
+    ]
+    for i, msg in enumerate(frames):
+        node._handle(RxFrame(wire.encode(msg), 1000), 10.0 + i)
+    assert node.core.counters.dropped == {"own-address": 1, "duplicate": 1, "table-full": 1}
+    status = node.estimation.status() if node.estimation is not None else {}
+    assert status["tracked"] == [2] and status["tracks_started"] == 1

@@ -99,10 +99,11 @@ SAMPLES: dict[str, BaseModel] = {
         counters={"frames_sent": 250},
     ),
     "truth": api.TruthPayload(
-        t=1765600001.0, positions={"1": (0.0, 0.0, 1.0), "2": (3.0, 0.5, 1.0)}
+        t=1765600001.0, node="world", positions={"1": (0.0, 0.0, 1.0), "2": (3.0, 0.5, 1.0)}
     ),
     "world_stats": api.WorldStatsPayload(
         t=1765600001.0,
+        node="world",
         version="0.1.0",
         uptime_s=30.0,
         members=[1, 2],

@@ -41,7 +41,7 @@ def _health(
 
 
 def _truth(positions: dict[str, tuple[float, float, float]]) -> bytes:
-    return api.TruthPayload(t=1.0, positions=positions).model_dump_json().encode()
+    return api.TruthPayload(t=1.0, node="world", positions=positions).model_dump_json().encode()
 
 
 def _neighbors(node: int, peer: int, d: float) -> bytes:

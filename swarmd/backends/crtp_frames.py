@@ -592,9 +592,13 @@ def odometry_from_log(values: Mapping[str, float], *, t: float, cf_time_ms: int)
     The world-frame velocity is rotated by −yaw into the horizontal frame the
     relative EKF expects (seed 001, Fig. 2). The yaw rate is the body z rate,
     equal to the horizontal-frame yaw rate up to the cosine of the tilt (1.5 %
-    at 10°). Raises ``KeyError`` if a variable is missing.
+    at 10°). Raises ``KeyError`` if a variable is missing and ``ValueError`` if the
+    float yaw is not finite (a diverged estimator), which the int16 values cannot be.
     """
-    yaw = math.radians(values["stateEstimate.yaw"])
+    yaw_deg = values["stateEstimate.yaw"]
+    if not math.isfinite(yaw_deg):
+        raise ValueError(f"stateEstimate.yaw is {yaw_deg}")
+    yaw = math.radians(yaw_deg)
     vx_w = values["stateEstimateZ.vx"] / 1000
     vy_w = values["stateEstimateZ.vy"] / 1000
     c, s = math.cos(yaw), math.sin(yaw)

@@ -214,6 +214,8 @@ class RelativeEKF:
 
     def predict(self, inputs: RelativeInputs, now: float) -> None:
         """Integrate Eq. (2)-(3) from the filter's time to ``now`` with ``inputs`` held."""
+        if not math.isfinite(now):
+            raise ValueError(f"now must be finite, got {now!r}")
         remaining = now - self.t
         if not remaining > 0.0:
             return

@@ -109,6 +109,8 @@ class RelativeLocalizer:
         self.config = config or LocalizerConfig()
         self._priors = dict(priors or {})
         self._tracks: dict[int, _Track] = {}
+        #: Neighbours' states not tracked because ``max_tracks`` filters were running.
+        self.refused_full = 0
         self._own: SenderState | None = None
         #: Sums of our odometry (vx, vy, yaw rate, samples) since the last shared state.
         self._since_shared = [0.0, 0.0, 0.0, 0]
@@ -199,6 +201,7 @@ class RelativeLocalizer:
         out: list[EstimationEvent] = []
         if track is None:
             if len(self._tracks) >= self.config.max_tracks:
+                self.refused_full += 1
                 return out
             prior = self._priors.get(peer)
             if prior is None:

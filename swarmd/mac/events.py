@@ -74,7 +74,7 @@ class NeighborExpired:
 
 @dataclass(frozen=True, slots=True)
 class NeighborReset:
-    """A neighbour's sequence numbers went backwards (it restarted); its table was reset."""
+    """A neighbour's sequence numbers went back past the reorder window: it restarted, new table."""
 
     t: float
     peer: int

@@ -24,6 +24,7 @@ from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Final
 
 from swarmd.mac.dstwr import MAX_TOF_TICKS, Fidelity
 from swarmd.mac.events import (
@@ -45,6 +46,16 @@ from swarmd.mac.message import (
 )
 from swarmd.mac.srv1_paper import PaperSrv1Table
 from swarmd.mac.srv2 import Mode, NeighborTable, RangingTable, TableOptions
+
+#: How far a neighbour's sequence number may step back and still be a late frame (the
+#: medium reordered it; the authentication window accepts 64) rather than a restart,
+#: which begins again at 1. A restart within the first 64 frames goes unseen until the
+#: old table expires.
+REORDER_WINDOW: Final = 64
+#: Drop reasons after which a message's TDMA block is still delivered: a neighbour
+#: without a ranging table takes slots all the same, and its schedule must be heard.
+#: After any other drop the message goes no further (no TDMA, no estimation).
+TDMA_HEARS_DROPPED: Final = frozenset({"table-full"})
 
 
 class ProtocolName(StrEnum):
@@ -356,26 +367,31 @@ class SwarmRanging:
             return
         self.receive(msg, rx_ts, now)
 
-    def receive(self, msg: RangingMessage, rx_ts: int, now: float) -> None:
-        """Process a neighbour's message received at ``rx_ts`` (our radio's clock)."""
+    def receive(self, msg: RangingMessage, rx_ts: int, now: float) -> str | None:
+        """Process a neighbour's message received at ``rx_ts`` (our radio's clock).
+
+        Returns None when the message was processed, else the reason it was dropped
+        (also counted and emitted as :class:`MessageDropped`), so that the runtime
+        gives the message's other blocks only to the parts that still want them.
+        """
         counters = self.counters
         counters.received += 1
         src = msg.src
         if src == self.address:
-            self._drop(now, src, "own-address")
-            return
+            return self._drop(now, src, "own-address")
         table = self._tables.get(src)
         if table is None:
             table = self._add_table(src, now)
             if table is None:
-                self._drop(now, src, "table-full")
-                return
+                return self._drop(now, src, "table-full")
         else:
             last = table.latest_unit
             if last is not None and msg.seq <= last.seq:
                 if msg.seq == last.seq:
-                    self._drop(now, src, "duplicate")
-                    return
+                    return self._drop(now, src, "duplicate")
+                if last.seq - msg.seq <= REORDER_WINDOW:
+                    # Its timestamps are older than the ones already used: nothing to add.
+                    return self._drop(now, src, "out-of-order")
                 # The neighbour restarted: its sequence numbers began again.
                 self._remove_table(src)
                 self._events.append(NeighborReset(now, src))
@@ -399,6 +415,7 @@ class SwarmRanging:
             self._events.append(result)
             if self.config.adaptive is not None:
                 self._adapt(table, result)
+        return None
 
     # -- inputs: timer ----------------------------------------------------------------------------
 
@@ -420,10 +437,11 @@ class SwarmRanging:
     def _unwrap(self, carried: int) -> int:
         return unwrap_seq(carried, self._seq)
 
-    def _drop(self, now: float, src: int, reason: str) -> None:
+    def _drop(self, now: float, src: int, reason: str) -> str:
         dropped = self.counters.dropped
         dropped[reason] = dropped.get(reason, 0) + 1
         self._events.append(MessageDropped(now, src, reason))
+        return reason
 
     def _add_table(self, peer: int, now: float) -> NeighborTable | None:
         if len(self._tables) >= self.config.max_neighbors:

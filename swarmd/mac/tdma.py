@@ -176,6 +176,8 @@ _U16: Final = struct.Struct("<H")
 _RUN: Final = struct.Struct("<HH")
 HEADER_SIZE: Final = _HEADER.size
 _MAX_KEY: Final = 0xFFFF
+#: The hop count's one byte: a path longer than this to a root is not followed.
+_MAX_HOPS: Final = 0xFF
 #: Frame-start differences below this are offset rounding (1 µs on air), not drift.
 _SYNC_DEADBAND_S: Final = 2e-6
 _KEY_SCALE: Final = 16
@@ -459,7 +461,7 @@ def encode_block(block: TdmaBlock) -> bytes:
     """The bytes of ``block`` (layout in docs/wire-format.md); ValueError for bad fields."""
     if not 1 <= block.sender <= 0xFFFF or not 0 <= block.root <= 0xFFFF:
         raise ValueError("sender and root must be 16-bit IDs")
-    if not 0 <= block.offset_us <= 0xFFFF_FFFF or not 0 <= block.hops <= 255:
+    if not 0 <= block.offset_us <= 0xFFFF_FFFF or not 0 <= block.hops <= _MAX_HOPS:
         raise ValueError("offset or hops out of range")
     out = bytearray(
         _HEADER.pack(
@@ -1344,6 +1346,8 @@ class TdmaNode:
                 continue  # that root stopped counting: gone
             if root == me:
                 continue  # a loop back to us
+            if hops >= _MAX_HOPS:
+                continue  # no room to count one more hop: a loop counting up, or a lie
             candidate = (root, hops + 1, q)
             if candidate < best:
                 best = candidate

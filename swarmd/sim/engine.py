@@ -50,7 +50,7 @@ from swarmd.mac import wire
 from swarmd.mac.dstwr import SPEED_OF_LIGHT, TICK_S, TS_MASK
 from swarmd.mac.events import DistanceMeasured, RangingKind
 from swarmd.mac.message import Extension, RangingMessage, SenderState
-from swarmd.mac.ranging import ProtocolName, SwarmRanging
+from swarmd.mac.ranging import TDMA_HEARS_DROPPED, ProtocolName, SwarmRanging
 from swarmd.mac.schedule import PeriodKind, PeriodModel
 from swarmd.mac.tdma import TdmaBlock, TdmaConfig, TdmaNode, decode_block
 from swarmd.mac.tdma import Transmission as SlotTx
@@ -253,11 +253,12 @@ class Simulation:
         app = node.app
         while pending and pending[0][0] <= until:
             done, msg, rx_ts, slotted = pending.popleft()
-            core.receive(msg, rx_ts, done)
-            if slotted is not None and node.tdma is not None:
+            dropped = core.receive(msg, rx_ts, done)
+            scheduled = dropped is None or dropped in TDMA_HEARS_DROPPED
+            if slotted is not None and node.tdma is not None and scheduled:
                 node.tdma.receive(slotted[1], msg.src, slotted[0])
             heard[msg.src].received += 1  # the pair exists: _end_tx counted the frame as sent
-            if app is not None:
+            if app is not None and dropped is None:
                 # Distances first: an app sees a measurement before the message behind it.
                 self._drain(node)
                 app.incoming(msg, done)

@@ -273,6 +273,10 @@ def test_odometry_rotates_world_velocity_into_the_horizontal_frame() -> None:
     assert (state.height, state.yaw_rate) == (1.5, -0.25)
     with pytest.raises(KeyError):
         odometry_from_log({"stateEstimateZ.vx": 1}, t=0.0, cf_time_ms=0)
+    # A diverged estimator's yaw: cos(nan) raises nothing, so the decoder must refuse it.
+    for bad in (math.nan, math.inf):
+        with pytest.raises(ValueError, match="yaw"):
+            odometry_from_log({**values, "stateEstimate.yaw": bad}, t=0.0, cf_time_ms=0)
 
 
 def test_onboard_distances_skip_missing_values_and_flag_new_ones() -> None:

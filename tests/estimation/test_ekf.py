@@ -248,6 +248,11 @@ def test_time_never_goes_backwards_and_extrapolation_leaves_the_filter_alone() -
     assert ekf.pose() == before
     ekf.predict(U, 11.0)
     assert ahead == ekf.pose()
+    # A time that is not a number would integrate forever (inf) or poison the state (nan).
+    for bad in (math.inf, math.nan):
+        with pytest.raises(ValueError, match="finite"):
+            ekf.predict(U, bad)
+    assert ekf.pose() == ahead
 
 
 def test_wrap_angle() -> None:

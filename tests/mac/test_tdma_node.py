@@ -225,6 +225,27 @@ def test_sync_follows_the_lowest_root() -> None:
     assert not [e for e in other.events() if isinstance(e, SyncAdjusted)]
 
 
+def test_a_root_255_hops_away_is_not_followed() -> None:
+    """Following it would count 256 hops, which no block can carry: every later TX would fail."""
+    node = start(5, 8)
+    for _ in range(4):
+        t = node.frame_start + 0.001
+        node.receive(t, 3, encode_block(TdmaBlock(BlockKind.SYNC, 3, 0, 1, 255, 7)))
+        next_frame(node)
+    assert (node.root, node.parent) == (5, None)
+    fs = node.frame_start
+    for tx in node.transmissions(fs, fs + node.config.frame_s):
+        assert decode_block(node.block(tx.start, tx)).hops == 0
+    # One hop less fits, and is followed.
+    closer = TdmaBlock(BlockKind.SYNC, 3, 0, 1, 254, 8)
+    node.receive(node.frame_start + 0.001, 3, encode_block(closer))
+    next_frame(node)
+    assert (node.root, node.parent) == (1, 3)
+    fs = node.frame_start
+    assert {decode_block(node.block(tx.start, tx)).hops
+            for tx in node.transmissions(fs, fs + node.config.frame_s)} == {255}  # fmt: skip
+
+
 def test_bad_config() -> None:
     with pytest.raises(ValueError):
         TdmaConfig(n_slots=0)
