@@ -229,11 +229,11 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
         configs.append(_load_config(NodeConfig, args, overrides))
     try:
         check_shared_process(configs)
-        # A backend that can check its options does so now, before zenoh waits for a router.
+        # Every backend checks its options now, before zenoh waits for a router.
         for config in configs:
-            check = getattr(load_backend(config.node.backend), "check_config", None)
-            if check is not None:
-                check(config.backends.get(config.node.backend, {}))
+            load_backend(config.node.backend).check_config(
+                config.backends.get(config.node.backend, {})
+            )
     except ValueError as exc:
         raise InputError(str(exc)) from exc
     _enter_realtime(args)

@@ -8,7 +8,9 @@ naming the field, which the CLI turns into exit code 2 before starting anything.
 
 Environment overrides name a field by its path with ``__`` between sections:
 ``SWARMD_NODE__ADDRESS=3``, ``SWARMD_ZENOH__CONNECT='["tcp/router:7447"]'``
-(values are parsed as JSON when they parse, else taken as strings).
+(values are parsed as JSON when they parse, else taken as strings; a field typed
+``str`` keeps the text). A process reads only the variables whose first part is
+one of its model's fields (:func:`env_variables`).
 """
 
 from __future__ import annotations
@@ -342,18 +344,53 @@ def _set_path(data: dict[str, Any], path: list[str], value: Any) -> None:
     data[path[-1]] = value
 
 
-def env_overrides(environ: Mapping[str, str], prefix: str = "SWARMD_") -> dict[str, Any]:
-    """``SWARMD_A__B=v`` -> ``{"a": {"b": v}}``, with JSON values where they parse."""
-    out: dict[str, Any] = {}
+def env_variables(
+    environ: Mapping[str, str], model: type[BaseModel] | None = None, prefix: str = "SWARMD_"
+) -> dict[tuple[str, ...], tuple[str, Any]]:
+    """Field path -> (variable, value) of every ``SWARMD_A__B=v``; JSON values where they parse.
+
+    With ``model``, only variables whose first part is one of its fields count: one
+    shell may hold a world's ``SWARMD_NODES`` and a node's ``SWARMD_NODE__ADDRESS``,
+    and neither is the other's mistake. A field typed ``str`` keeps the raw text
+    (``SWARMD_SWARM=NaN`` is the swarm "NaN", not a float).
+    """
+    out: dict[tuple[str, ...], tuple[str, Any]] = {}
     for name, raw in environ.items():
         if not name.startswith(prefix) or name == prefix:
             continue
-        path = name[len(prefix) :].lower().split("__")
+        path = tuple(name[len(prefix) :].lower().split("__"))
+        if model is not None and path[0] not in model.model_fields:
+            continue
         try:
             value: Any = json.loads(raw)
         except ValueError:
             value = raw
-        _set_path(out, path, value)
+        if not isinstance(value, str) and model is not None and _is_str_field(model, path):
+            value = raw
+        out[path] = (name, value)
+    return out
+
+
+def _is_str_field(model: type[BaseModel], path: tuple[str, ...]) -> bool:
+    """Whether ``path`` leads through nested models to a field annotated ``str``."""
+    for i, part in enumerate(path):
+        field = model.model_fields.get(part)
+        if field is None:
+            return False
+        annotation = field.annotation
+        if i == len(path) - 1:
+            return annotation is str
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            return False
+        model = annotation
+    return False
+
+
+def env_overrides(environ: Mapping[str, str], prefix: str = "SWARMD_") -> dict[str, Any]:
+    """``SWARMD_A__B=v`` -> ``{"a": {"b": v}}``, with JSON values where they parse."""
+    out: dict[str, Any] = {}
+    for path, (_, value) in env_variables(environ, prefix=prefix).items():
+        _set_path(out, list(path), value)
     return out
 
 
@@ -380,13 +417,28 @@ def load(
     source = str(path) if path is not None else "configuration"
     if path is not None:
         data = read_toml(path, ConfigError)
-    data = merge(data, env_overrides(os.environ if environ is None else environ))
+    variables = env_variables(os.environ if environ is None else environ, model)
+    for field_path, (_, value) in variables.items():
+        _set_path(data, list(field_path), value)
     if overrides:
         data = merge(data, overrides)
     try:
         return model.model_validate(data)
     except ValidationError as exc:
+        loc = tuple(str(p) for p in exc.errors()[0]["loc"])
+        # A bad value from the environment is named by its variable, not the file.
+        culprit = next((v for p, (v, _) in variables.items() if loc[: len(p)] == p), None)
+        if culprit is not None and not (overrides and _has_path(overrides, loc)):
+            source = f"{source} ({culprit})"
         raise ConfigError(format_validation_error(source, exc)) from None
+
+
+def _has_path(data: Mapping[str, Any], path: tuple[str, ...]) -> bool:
+    for part in path:
+        if not isinstance(data, Mapping) or part not in data:
+            return False
+        data = data[part]
+    return True
 
 
 def zenoh_config(section: ZenohSection) -> Any:

@@ -45,6 +45,33 @@ def test_env_overrides_parse_json_or_keep_strings() -> None:
     assert env_overrides({"SWARMD_A__B": "3", "SWARMD_C": "hello"}) == {"a": {"b": 3}, "c": "hello"}
 
 
+def test_one_shell_can_hold_the_variables_of_a_world_a_node_and_the_hardware_tests() -> None:
+    env = {
+        "SWARMD_NODES": "12",  # the world's
+        "SWARMD_NODE__ADDRESS": "3",  # the node's
+        "SWARMD_HW_SERIAL_PORT": "/dev/ttyACM0",  # hwtests/
+    }
+    assert load(NodeConfig, None, environ=env).node.address == 3
+    assert load(WorldConfig, None, environ=env).nodes == 12
+
+
+def test_a_text_field_from_the_environment_keeps_its_text() -> None:
+    for text in ("NaN", "true", "null", "007"):
+        cfg = load(NodeConfig, None, environ={"SWARMD_SWARM": text, "SWARMD_NODE__ADDRESS": "3"})
+        assert cfg.swarm == text
+
+
+def test_a_bad_value_from_the_environment_names_its_variable() -> None:
+    with pytest.raises(ConfigError) as err:
+        load(NodeConfig, None, environ={"SWARMD_NODE__ADDRESS": "300"})
+    assert "SWARMD_NODE__ADDRESS" in str(err.value) and "node.address" in str(err.value)
+    with pytest.raises(ConfigError) as err:
+        load(
+            NodeConfig, None, environ={"SWARMD_NODE__ADDRESS": "3", "SWARMD_NODE__BACKEND_": "x"}
+        )  # a typo
+    assert "SWARMD_NODE__BACKEND_" in str(err.value)
+
+
 @pytest.mark.parametrize(
     ("text", "field"),
     [
@@ -79,6 +106,32 @@ def test_cli_invalid_toml_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[
     path.write_text("[node\n")
     assert main(["world", "--config", str(path)]) == 2
     assert "invalid TOML" in capsys.readouterr().err
+    path.write_bytes(b"\xff\xfe[node]\n")
+    for command in ("run", "world", "sim"):
+        out = str(tmp_path / "out.json")
+        args = (
+            [command, str(path), "--out", out]
+            if command == "sim"
+            else [command, "--config", str(path)]
+        )
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert "not UTF-8" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize(
+    ("backend", "table"),
+    [("zenoh", "[backends.zenoh]\ntx_led_s = 0.01\n"),
+     ("crazyflie", '[backends.crazyflie]\nodometry_period_ms = 25\n')],
+)  # fmt: skip
+def test_a_bad_backend_option_exits_2_before_waiting_for_a_router(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], backend: str, table: str
+) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(f'[node]\naddress = 2\nbackend = "{backend}"\n{table}')
+    assert main(["run", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"backends.{backend}" in err and err.count("\n") == 1
 
 
 def test_security_settings_reach_zenoh_and_half_settings_are_refused(tmp_path: Path) -> None:

@@ -184,7 +184,12 @@ class BackendHealth:
 
 
 class Backend(Protocol):
-    """A radio. All methods are called from the event loop's thread."""
+    """A radio. All methods are called from the event loop's thread.
+
+    Each backend class also has a static ``check_config(options)``, which validates its
+    ``[backends.<name>]`` table without any I/O (``ValueError`` naming the option), so
+    that ``swarmd run`` refuses a bad option at once with exit code 2.
+    """
 
     #: The registry name ("zenoh", "serial", "crazyflie").
     name: str

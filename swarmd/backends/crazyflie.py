@@ -415,6 +415,11 @@ class CrazyflieBackend:
 
     name = "crazyflie"
 
+    @staticmethod
+    def check_config(config: dict[str, Any]) -> None:
+        """Validate ``backends.crazyflie`` before any link (``ValueError`` naming the field)."""
+        parse_config(config)
+
     def __init__(
         self, config: dict[str, Any], *, swarm: str, address: int, session: Any = None
     ) -> None:

@@ -283,6 +283,11 @@ class ZenohMediumBackend:
     #: ``transmit`` takes ``soft=True`` (see :func:`~swarmd.backends.base.takes_soft_delayed_tx`).
     soft_delayed_tx = True
 
+    @staticmethod
+    def check_config(config: dict[str, Any]) -> None:
+        """Validate ``backends.zenoh`` before connecting (``ValueError`` naming the option)."""
+        _options(config)
+
     def __init__(self, config: dict[str, Any], *, swarm: str, address: int, session: Any) -> None:
         if not 1 <= address <= 254:
             raise ValueError(f"address must be 1..254, got {address!r}")

@@ -299,9 +299,11 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
 def read_toml(path: Path, error: type[ValueError]) -> dict[str, Any]:
     """The table of a TOML file; an unreadable or invalid file raises ``error`` (one line)."""
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
     except OSError as exc:
         raise error(f"{path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise error(f"{path}: invalid TOML: {exc}") from None
 
