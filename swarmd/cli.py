@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
 import sys
 from collections.abc import Callable, Coroutine, Sequence
 from pathlib import Path
@@ -46,6 +48,44 @@ def _serve(main: Coroutine[Any, Any, int]) -> int:
         raise HostRefused(str(exc)) from None
 
 
+def _number(kind: type[int] | type[float], low: float, high: float = math.inf, *,
+            low_open: bool = False) -> Callable[[str], Any]:  # fmt: skip
+    """An argparse ``type`` for a finite number in [low, high] (``(low, high]`` if low_open)."""
+    if low_open:
+        bounds = f"> {low:g}" if high == math.inf else f"in ({low:g}, {high:g}]"
+    else:
+        bounds = f">= {low:g}" if high == math.inf else f"{low:g}..{high:g}"
+    noun = "an integer" if kind is int else "a number"
+
+    def parse(text: str) -> int | float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {noun}, got {text!r}") from None
+        inside = (value > low if low_open else value >= low) and value <= high
+        if not (math.isfinite(value) and inside):
+            raise argparse.ArgumentTypeError(f"must be {bounds}, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in some messages
+    return parse
+
+
+#: Argument types of the flags: counts, durations, probabilities.
+_POSITIVE_INT = _number(int, 1)
+_POSITIVE = _number(float, 0.0, low_open=True)
+_NON_NEGATIVE = _number(float, 0.0)
+_PROBABILITY = _number(float, 0.0, 1.0)
+_NODE_COUNT = _number(int, 1, 254)
+
+
+def _swarm_name(text: str) -> str:
+    """An argparse ``type`` for ``--swarm``: the config's pattern (a zenoh key chunk)."""
+    if not re.fullmatch(r"[A-Za-z0-9_-]+", text):
+        raise argparse.ArgumentTypeError(f"letters, digits, '_' and '-' only, got {text!r}")
+    return text
+
+
 def _add_ranging_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--protocol",
@@ -54,7 +94,10 @@ def _add_ranging_options(p: argparse.ArgumentParser) -> None:
         help="ranging protocol (default: srv2)",
     )
     p.add_argument(
-        "--k", type=int, default=None, help="carried TX stamps (default: 5 for srv2, 1 otherwise)"
+        "--k",
+        type=_POSITIVE_INT,
+        default=None,
+        help="carried TX stamps (default: 5 for srv2, 1 otherwise)",
     )
     p.add_argument(
         "--fidelity",
@@ -92,6 +135,7 @@ def cmd_replay(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.trace import TraceError, load_trace
 
     config = _ranging_config(args)
+    summary = None if args.summary is None else _output_path(args.summary, "--summary")
     try:
         records = load_trace(Path(args.trace), args.format)
     except OSError as exc:
@@ -102,8 +146,8 @@ def cmd_replay(args: argparse.Namespace, out: TextIO) -> int:
     write = out.write
     for distance in replay.run(records):
         write(json.dumps(distance.to_json(), separators=(",", ":")) + "\n")
-    if args.summary:
-        Path(args.summary).write_text(json.dumps(replay.summary(), indent=2) + "\n")
+    if summary is not None:
+        summary.write_text(json.dumps(replay.summary(), indent=2) + "\n")
     return EXIT_OK
 
 
@@ -116,6 +160,16 @@ def _load_scenario(path: str) -> Scenario:
         raise InputError(str(exc)) from exc
 
 
+def _output_path(text: str, flag: str) -> Path:
+    """A file to write at the end of a run, checked before the run (its directory exists)."""
+    path = Path(text)
+    if not path.parent.is_dir():
+        raise InputError(f"{flag}: no directory {str(path.parent)!r}")
+    if path.is_dir():
+        raise InputError(f"{flag}: {text!r} is a directory")
+    return path
+
+
 def cmd_sim(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.mac.ranging import ProtocolName
     from swarmd.progress import progress_bar
@@ -123,22 +177,27 @@ def cmd_sim(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.trace import write_jsonl
 
     scenario = _load_scenario(args.scenario)
-    if args.duration is not None and args.duration <= 0:
-        raise InputError("--duration must be > 0")
-    sim = Simulation(
-        scenario,
-        seed=args.seed,
-        protocol=ProtocolName(args.protocol) if args.protocol else None,
-        duration_s=args.duration,
-        record_trace=args.trace is not None,
-    )
+    result_path = _output_path(args.out, "--out")
+    trace_path = None if args.trace is None else _output_path(args.trace, "--trace")
+    try:  # the mobility model reads its trajectory file here
+        sim = Simulation(
+            scenario,
+            seed=args.seed,
+            protocol=ProtocolName(args.protocol) if args.protocol else None,
+            duration_s=args.duration,
+            record_trace=trace_path is not None,
+        )
+    except OSError as exc:
+        raise InputError(f"{args.scenario}: {exc.filename}: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise InputError(f"{args.scenario}: {exc}") from None
     with progress_bar(sim.duration, "simulating", unit="s", enabled=not args.quiet) as bar:
         result = sim.run(progress=bar)
     if args.no_timing:
         del result["timing"]
-    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
-    if args.trace:
-        write_jsonl(sim.trace_records(), args.trace)
+    result_path.write_text(json.dumps(result, indent=2) + "\n")
+    if trace_path is not None:
+        write_jsonl(sim.trace_records(), trace_path)
     totals = result["totals"]
     out.write(
         f"{scenario.name}: {result['nodes']} nodes, {sim.duration:g} s, {result['protocol']}: "
@@ -154,8 +213,6 @@ def cmd_experiment(args: argparse.Namespace, out: TextIO) -> int:
 
     if args.name not in EXPERIMENTS:
         raise InputError(f"unknown experiment {args.name!r}; one of: {', '.join(EXPERIMENTS)}")
-    if args.runs is not None and args.runs < 1:
-        raise InputError("--runs must be >= 1")
     path = run_experiment(
         args.name, Path(args.out), runs=args.runs, seed=args.seed, quick=args.quick,
         progress=not args.quiet,
@@ -263,34 +320,37 @@ def cmd_router(args: argparse.Namespace, out: TextIO) -> int:
     return _serve(run_router(config))
 
 
+def _viewer(args: argparse.Namespace) -> tuple[list[str], str, dict[str, Any]]:
+    """A viewer's endpoints, swarm and zenoh settings: ``--config`` and env, then flags."""
+    from swarmd.config import ConfigError, ViewerConfig
+
+    viewer = _load_config(ViewerConfig, args, {})
+    try:
+        settings = viewer.client_settings()
+    except ConfigError as exc:
+        raise InputError(str(exc)) from exc
+    return args.connect or viewer.zenoh.connect, args.swarm or viewer.swarm, settings
+
+
 def cmd_watch(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.watch import run_watch
 
-    if args.refresh <= 0:
-        raise InputError("--refresh must be > 0")
+    connect, swarm, extra = _viewer(args)
     return _serve(
         run_watch(
-            args.connect or ["tcp/127.0.0.1:7447"], args.swarm, out=out,
-            refresh_s=args.refresh, once_after_s=args.once,
+            connect, swarm, out=out, refresh_s=args.refresh, once_after_s=args.once, extra=extra
         )
-    )  # fmt: skip
-
-
-def _duration(args: argparse.Namespace) -> float | None:
-    if args.duration is not None and args.duration <= 0:
-        raise InputError("--duration must be > 0")
-    return args.duration  # type: ignore[no-any-return]
+    )
 
 
 def cmd_record(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.record import run_record
 
-    path = Path(args.out)
-    if not path.parent.is_dir():
-        raise InputError(f"--out: no directory {str(path.parent)!r}")
+    path = _output_path(args.out, "--out")
+    connect, swarm, extra = _viewer(args)
     return run_record(
-        args.connect or ["tcp/127.0.0.1:7447"], path, swarm=args.swarm, frames=args.frames,
-        duration_s=_duration(args), out=out,
+        connect, path, swarm=swarm, frames=args.frames, duration_s=args.duration, out=out,
+        extra=extra,
     )  # fmt: skip
 
 
@@ -299,9 +359,10 @@ def cmd_foxglove(args: argparse.Namespace, out: TextIO) -> int:
 
     if not 0 <= args.port <= 65535:
         raise InputError("--port must be 0..65535")
+    connect, swarm, extra = _viewer(args)
     return run_bridge(
-        args.connect or ["tcp/127.0.0.1:7447"], swarm=args.swarm, host=args.host,
-        port=args.port, duration_s=_duration(args), out=out,
+        connect, swarm=swarm, host=args.host, port=args.port, duration_s=args.duration, out=out,
+        extra=extra,
     )  # fmt: skip
 
 
@@ -312,9 +373,10 @@ def cmd_dashboard(args: argparse.Namespace, out: TextIO) -> int:
         host, port = parse_http(args.http)
     except ValueError as exc:
         raise InputError(f"--http: {exc}") from exc
+    connect, swarm, extra = _viewer(args)
     return run_dashboard(
-        args.connect or ["tcp/127.0.0.1:7447"], swarm=args.swarm, host=host, port=port,
-        duration_s=_duration(args), out=out,
+        connect, swarm=swarm, host=host, port=port, duration_s=args.duration, out=out,
+        extra=extra,
     )  # fmt: skip
 
 
@@ -417,7 +479,11 @@ def cmd_schemas(args: argparse.Namespace, out: TextIO) -> int:
         for name in stale:
             out.write(f"stale: {name}\n")
         return EXIT_FAILURE if stale else EXIT_OK
-    for path in write_schemas(directory):
+    try:
+        written = write_schemas(directory)
+    except OSError as exc:
+        raise InputError(f"--dir: {exc.filename}: {exc.strerror or exc}") from None
+    for path in written:
         out.write(f"{path}\n")
     return EXIT_OK
 
@@ -441,9 +507,13 @@ def _sizes(text: str) -> list[int]:
         sizes = [int(x) for x in text.split(",")]
     except ValueError:
         raise InputError(f"expected comma-separated integers, got {text!r}") from None
-    if not sizes or min(sizes) < 2:
-        raise InputError(f"swarm sizes must be >= 2, got {text!r}")
+    if not sizes or min(sizes) < 2 or max(sizes) > 254:
+        raise InputError(f"--nodes: swarm sizes must be 2..254, got {text!r}")
     return sizes
+
+
+def _or(value: float | None, default: float) -> float:
+    return default if value is None else value
 
 
 def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
@@ -453,7 +523,7 @@ def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
         from swarmd.bench_daemon import run_daemon_bench
 
         return run_daemon_bench(
-            sizes=_sizes(args.nodes or "5,10,15,20,25"), duration_s=args.duration or 30.0,
+            sizes=_sizes(args.nodes or "5,10,15,20,25"), duration_s=_or(args.duration, 30.0),
             out=out, per_process=args.per_process, realtime=args.realtime,
             realtime_routers=args.realtime_routers,
         )  # fmt: skip
@@ -461,12 +531,14 @@ def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
         from swarmd.bench import run_sim_bench
 
         return run_sim_bench(
-            nodes=_sizes(args.nodes or "10,25,50,100"), duration_s=args.duration or 200.0, out=out
+            nodes=_sizes(args.nodes or "10,25,50,100"),
+            duration_s=_or(args.duration, 200.0),
+            out=out,
         )
     if args.target == "crazyflie":
         from swarmd.bench_crazyflie import run_crazyflie_bench
 
-        return run_crazyflie_bench(duration_s=args.duration or 5.0, out=out)
+        return run_crazyflie_bench(duration_s=_or(args.duration, 5.0), out=out)
     if args.target == "auth":
         from swarmd.bench import run_auth_bench
 
@@ -580,7 +652,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="scenario TOML file")
     p.add_argument("--out", required=True, metavar="RESULT.json", help="result file")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
-    p.add_argument("--duration", type=float, default=None, help="override the duration, s")
+    p.add_argument("--duration", type=_POSITIVE, default=None, help="override the duration, s")
     p.add_argument(
         "--protocol", choices=["srv2", "srv1", "srv1-paper", "ieee"], default=None,
         help="override the scenario's ranging protocol",
@@ -609,7 +681,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", help="experiment name")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument(
-        "--runs", type=int, default=None, help="runs per point (default: per experiment)"
+        "--runs", type=_POSITIVE_INT, default=None, help="runs per point (default: per experiment)"
     )
     p.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
     p.add_argument("--quick", action="store_true", help="short runs, for tests and a first look")
@@ -653,7 +725,7 @@ def build_parser() -> argparse.ArgumentParser:
         "virtual swarm in this process, sharing one zenoh session (zenoh backend only: on "
         "one machine, a process per node spends most of its CPU being woken)",
     )
-    p.add_argument("--swarm", default=None, help="swarm name")
+    p.add_argument("--swarm", type=_swarm_name, default=None, help="swarm name")
     zenoh_flags(p, listen=True)
     p.add_argument("--mode", choices=["client", "peer"], default=None, help="zenoh mode")
     realtime_flag(p)
@@ -667,8 +739,10 @@ def build_parser() -> argparse.ArgumentParser:
         "truth on swarmd/<swarm>/world/truth.",
     )
     p.add_argument("--config", help="world configuration (TOML, see configs/world.example.toml)")
-    p.add_argument("--swarm", default=None, help="swarm name")
-    p.add_argument("--nodes", type=int, default=None, help="nodes placed by the mobility model")
+    p.add_argument("--swarm", type=_swarm_name, default=None, help="swarm name")
+    p.add_argument(
+        "--nodes", type=_NODE_COUNT, default=None, help="nodes placed by the mobility model"
+    )
     zenoh_flags(p)
     realtime_flag(p)
     p.set_defaults(func=cmd_world)
@@ -684,6 +758,17 @@ def build_parser() -> argparse.ArgumentParser:
     realtime_flag(p)
     p.set_defaults(func=cmd_router)
 
+    def viewer_flags(p: argparse.ArgumentParser) -> None:
+        zenoh_flags(p)
+        p.add_argument("--swarm", type=_swarm_name, default=None,
+                       help="swarm name (default: --config's, else demo)")  # fmt: skip
+        p.add_argument(
+            "--config", metavar="NODE.toml",
+            help="take the swarm and [zenoh] (endpoints, TLS, user, password_file) from a "
+            "node's configuration file, as SWARMD_ZENOH__* from the environment; a viewer "
+            "is always a client (docs/security.md)",
+        )  # fmt: skip
+
     p = sub.add_parser(
         "watch",
         help="live terminal dashboard of a swarm",
@@ -691,20 +776,18 @@ def build_parser() -> argparse.ArgumentParser:
         "nodes, backend state, rates, and the latest distance per pair (with its error "
         "when a virtual world publishes truth).",
     )
-    zenoh_flags(p)
-    p.add_argument("--swarm", default="demo", help="swarm name (default demo)")
-    p.add_argument("--refresh", type=float, default=0.5, help="refresh period, s (default 0.5)")
+    viewer_flags(p)
+    p.add_argument("--refresh", type=_POSITIVE, default=0.5, help="refresh period, s (default 0.5)")
     p.add_argument(
-        "--once", type=float, default=None, metavar="SECONDS",
+        "--once", type=_NON_NEGATIVE, default=None, metavar="SECONDS",
         help="print one frame after SECONDS and exit (for scripts)",
     )  # fmt: skip
     p.set_defaults(func=cmd_watch)
 
     def observer_flags(p: argparse.ArgumentParser) -> None:
-        zenoh_flags(p)
-        p.add_argument("--swarm", default="demo", help="swarm name (default demo)")
+        viewer_flags(p)
         p.add_argument(
-            "--duration", type=float, default=None, metavar="SECONDS",
+            "--duration", type=_POSITIVE, default=None, metavar="SECONDS",
             help="stop after SECONDS (default: at SIGINT/SIGTERM)",
         )  # fmt: skip
 
@@ -765,8 +848,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="A compose file with one zenoh router, the world and node1..nodeN, all in "
         "client mode; only the router's port is published.",
     )
-    p.add_argument("--nodes", type=int, required=True, help="number of nodes")
-    p.add_argument("--swarm", default="demo", help="swarm name (default demo)")
+    p.add_argument("--nodes", type=_NODE_COUNT, required=True, help="number of nodes")
+    p.add_argument("--swarm", type=_swarm_name, default="demo", help="swarm name (default demo)")
     p.add_argument("--image", default="swarmd:latest", help="image (default swarmd:latest)")
     p.add_argument("--port", type=int, default=7447, help="router port (default 7447)")
     p.add_argument("--out", default=None, help="file to write (default: standard output)")
@@ -782,7 +865,7 @@ def build_parser() -> argparse.ArgumentParser:
         "installed (make fuzz installs it), else a seeded mutation fuzzer.",
     )
     p.add_argument("target", choices=[*FUZZ_TARGETS, "all"], help="decoder to fuzz, or all")
-    p.add_argument("--runs", type=int, default=1_000_000, help="inputs per target (10^6)")
+    p.add_argument("--runs", type=_POSITIVE_INT, default=1_000_000, help="inputs per target (10^6)")
     p.add_argument("--seed", type=int, default=1, help="mutation fuzzer seed (default 1)")
     p.add_argument("--engine", choices=["auto", "atheris", "mutation"], default="auto",
                    help="atheris if installed (auto), or force one")  # fmt: skip
@@ -793,13 +876,13 @@ def build_parser() -> argparse.ArgumentParser:
         "soak",
         help="run a swarm of real processes for a long time and check for leaks",
         description="Start a router, the world and N nodes; sample every node's memory, "
-        "threads, asyncio tasks and counters; after warm-up, memory must stay within 10 %%, "
+        "threads, asyncio tasks and counters; after warm-up, memory must stay within 10 %, "
         "tasks and threads must not grow, and counters must add up (docs/reliability.md).",
     )
-    p.add_argument("--nodes", type=int, default=25, help="nodes (default 25)")
-    p.add_argument("--duration", type=float, default=600.0, help="seconds (default 600)")
-    p.add_argument("--sample", type=float, default=10.0, help="sampling period, s (default 10)")
-    p.add_argument("--warmup", type=float, default=60.0, help="warm-up, s (default 60)")
+    p.add_argument("--nodes", type=_NODE_COUNT, default=25, help="nodes (default 25)")
+    p.add_argument("--duration", type=_POSITIVE, default=600.0, help="seconds (default 600)")
+    p.add_argument("--sample", type=_POSITIVE, default=10.0, help="sampling period, s (default 10)")
+    p.add_argument("--warmup", type=_NON_NEGATIVE, default=60.0, help="warm-up, s (default 60)")
     p.add_argument("--json", default=None, metavar="FILE", help="write every sample here")
     p.set_defaults(func=cmd_soak)
 
@@ -812,7 +895,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--id", type=int, default=1, help="key id, 0..255 (default 1)")
     p.add_argument("--not-before", default=None, help="ISO 8601 start of validity (default now)")
-    p.add_argument("--days", type=float, default=None, help="validity in days (default: no end)")
+    p.add_argument(
+        "--days", type=_POSITIVE, default=None, help="validity in days (default: no end)"
+    )
     p.set_defaults(func=cmd_keygen)
 
     p = sub.add_parser(
@@ -835,12 +920,12 @@ def build_parser() -> argparse.ArgumentParser:
         "generates a synthetic trace and replays it with SRv2 (no processes, no network).",
     )
     p.add_argument("--nodes", type=int, default=8, help="number of nodes (default 8)")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
+    p.add_argument("--duration", type=_POSITIVE, default=20.0, help="seconds (default 20)")
     p.add_argument(
         "--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
         help="the router's endpoint (default tcp/127.0.0.1:7447)",
     )  # fmt: skip
-    p.add_argument("--swarm", default="demo", help="swarm name (default demo)")
+    p.add_argument("--swarm", type=_swarm_name, default="demo", help="swarm name (default demo)")
     p.add_argument(
         "--plot",
         default="swarmd-demo.png",
@@ -870,20 +955,24 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["ranging", "sim", "daemon", "auth", "crazyflie", "serial", "ekf", "tdma"],
         help="what to measure",
     )
-    p.add_argument("--neighbours", type=int, default=26, help="ranging: neighbour count (26)")
-    p.add_argument("--repeat", type=int, default=7, help="ranging / auth / ekf: timing rounds (7)")
+    p.add_argument(
+        "--neighbours", type=_POSITIVE_INT, default=26, help="ranging: neighbour count (26)"
+    )
+    p.add_argument(
+        "--repeat", type=_POSITIVE_INT, default=7, help="ranging / auth / ekf: timing rounds (7)"
+    )
     p.add_argument(
         "--nodes", default=None,
         help="sim / daemon: swarm sizes (default 10,25,50,100 / 5,10,15,20,25); "
         "tdma: node count (1000)",
     )  # fmt: skip
     p.add_argument(
-        "--duration", type=float, default=None,
+        "--duration", type=_POSITIVE, default=None,
         help="sim: simulated seconds (200); daemon: wall seconds per size (30); "
         "crazyflie: wall seconds per frame size (5)",
     )  # fmt: skip
     p.add_argument(
-        "--per-process", type=int, default=1, metavar="K",
+        "--per-process", type=_POSITIVE_INT, default=1, metavar="K",
         help="daemon: nodes per swarmd run process (1: a process per node, as on robots)",
     )  # fmt: skip
     p.add_argument(
@@ -914,7 +1003,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     q.add_argument("--link", metavar="PATH", help="keep a symlink PATH to the pty (a stable port)")
     zenoh_flags(q)
-    q.add_argument("--swarm", default="demo", help="swarm name (default demo)")
+    q.add_argument("--swarm", type=_swarm_name, default="demo", help="swarm name (default demo)")
     q.add_argument(
         "--address", type=int, default=None,
         help="the virtual node's address (default: the short address the host configures)",
@@ -927,11 +1016,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--protocol-version", type=int, default=None, metavar="V",
         help="pretend to speak protocol version V (fault injection)",
     )  # fmt: skip
-    q.add_argument("--corrupt", type=float, default=0.0, metavar="P",
+    q.add_argument("--corrupt", type=_PROBABILITY, default=0.0, metavar="P",
                    help="replace each byte sent with a random one with probability P")  # fmt: skip
-    q.add_argument("--garbage", type=float, default=0.0, metavar="P",
+    q.add_argument("--garbage", type=_PROBABILITY, default=0.0, metavar="P",
                    help="send random bytes before a frame with probability P")  # fmt: skip
-    q.add_argument("--truncate", type=float, default=0.0, metavar="P",
+    q.add_argument("--truncate", type=_PROBABILITY, default=0.0, metavar="P",
                    help="cut a frame short with probability P")  # fmt: skip
     q.add_argument("--seed", type=int, default=1, help="seed of the fault injection (default 1)")
     q.set_defaults(func=cmd_emulate_dw3000)
@@ -952,7 +1041,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--port", type=int, default=19850, help="UDP port (default 19850)")
     q.add_argument("--address", type=int, required=True, help="the virtual node's address")
     zenoh_flags(q)
-    q.add_argument("--swarm", default="demo", help="swarm name (default demo)")
+    q.add_argument("--swarm", type=_swarm_name, default="demo", help="swarm name (default demo)")
     q.add_argument(
         "--onboard", action="store_true",
         help="range onboard (SRv2) and log the distances, instead of the swarmd app",
@@ -961,9 +1050,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--standalone", action="store_true",
         help="no world: every frame is sent at once, nothing is received",
     )  # fmt: skip
-    q.add_argument("--drop", type=float, default=0.0, metavar="P",
+    q.add_argument("--drop", type=_PROBABILITY, default=0.0, metavar="P",
                    help="lose each app-channel and log-data packet with probability P")  # fmt: skip
-    q.add_argument("--silence", type=float, default=3.0, metavar="S",
+    q.add_argument("--silence", type=_NON_NEGATIVE, default=3.0, metavar="S",
                    help="seconds of silence on SIGUSR1 (default 3)")  # fmt: skip
     q.add_argument("--seed", type=int, default=1, help="seed of the fault injection (default 1)")
     q.set_defaults(func=cmd_emulate_crazyflie)

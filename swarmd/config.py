@@ -308,6 +308,24 @@ class RouterConfig(_Strict):
     zenoh: RouterZenohSection = RouterZenohSection()
 
 
+class ViewerConfig(BaseModel):
+    """What ``watch``, ``record``, ``foxglove`` and ``dashboard`` take from ``--config``.
+
+    The swarm and the ``[zenoh]`` section (endpoints, TLS, user and password) of any
+    node's configuration file; its other sections are not theirs and are ignored. A
+    viewer is always a client, whatever the file's mode.
+    """
+
+    model_config = ConfigDict(extra="ignore")
+
+    swarm: str = Field("demo", pattern=r"^[A-Za-z0-9_-]+$")
+    zenoh: ZenohSection = ZenohSection()
+
+    def client_settings(self) -> dict[str, Any]:
+        """The zenoh settings (key path -> value) beyond the endpoints: security, extra."""
+        return {**security_settings(self.zenoh), **self.zenoh.extra}
+
+
 def swarm_size_env(nodes: int) -> dict[str, str]:
     """The ``SWARMD_*`` settings every node of a swarm of ``nodes`` needs beyond the defaults.
 

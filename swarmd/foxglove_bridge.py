@@ -1,7 +1,7 @@
 """``swarmd foxglove``: a live Foxglove view of a swarm, over the Foxglove WebSocket protocol.
 
 Built on ``foxglove-sdk``: it serves ``ws://HOST:PORT`` (subprotocol
-``foxglove.websocket.v1``), which the Foxglove app opens as a "Foxglove WebSocket"
+``foxglove.sdk.v1``), which the Foxglove app opens as a "Foxglove WebSocket"
 connection. What it reads is only the public zenoh API (:mod:`swarmd.observe`);
 what it serves (``docs/foxglove.md``):
 

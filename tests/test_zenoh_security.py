@@ -74,6 +74,7 @@ class Secured:
             ("world", f'swarm = "{SWARM}"\nnodes = 2\n'),
             ("node-1", f'swarm = "{SWARM}"\n[node]\naddress = 1\n'),
             ("node-2", f'swarm = "{SWARM}"\n[node]\naddress = 2\n'),
+            ("dash", f'swarm = "{SWARM}"\n'),
         ):
             pw = d / f"{user}.password"
             body = client.format(endpoint=self.endpoint, user=user, pw=pw, ca=self.ca)
@@ -181,6 +182,23 @@ def test_router_enforces_who_writes_where(secured: Secured) -> None:
         sub.undeclare()
     for s in (dash, node2, dash_writer):
         s.close()
+
+
+def test_swarmds_own_viewer_logs_in_with_a_config_file(secured: Secured) -> None:
+    """``swarmd watch --config``: the dashboard user's TLS and password, from its file."""
+    secured.spawn("world", "world.toml")
+    secured.spawn("run", "node-1.toml")
+    secured.spawn("run", "node-2.toml")
+    watch = [sys.executable, "-m", "swarmd", "watch", "--config", str(secured.dir / "dash.toml")]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    table = ""
+    for _ in range(3):  # the router and the nodes are still starting
+        done = subprocess.run(watch + ["--once", "4"], env=env, capture_output=True, timeout=60)
+        assert done.returncode == 0, done.stderr.decode()
+        table = done.stdout.decode()
+        if f"swarm {SWARM}: 2 nodes, 2 alive" in table and "1->2" in table:
+            break
+    assert f"swarm {SWARM}: 2 nodes, 2 alive" in table and "1->2" in table, table
 
 
 def test_wrong_password_unknown_user_and_untrusted_server_are_refused(secured: Secured) -> None:

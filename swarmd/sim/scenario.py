@@ -275,6 +275,15 @@ class Scenario(_Strict):
     mobility: MobilitySection = MobilitySection()
     tdma: TdmaSection = TdmaSection()
 
+    @model_validator(mode="after")
+    def _check(self) -> Scenario:
+        if self.mobility.model == "trajectory" and self.mobility.file is None:
+            raise ValueError("mobility.file is required for model 'trajectory'")
+        n_slots = self.tdma.n_slots
+        if self.mac == "tdma" and n_slots is not None and n_slots < self.nodes:
+            raise ValueError(f"tdma.n_slots ({n_slots}) must be at least nodes ({self.nodes})")
+        return self
+
 
 class ScenarioError(ValueError):
     """A scenario file that cannot be used; the message is one line naming the field."""

@@ -1,0 +1,75 @@
+"""Bad flags, paths and scenarios: one line on stderr, exit code 2, before anything runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from swarmd.cli import main
+
+
+def _exit_code(argv: list[str]) -> int:
+    try:
+        return main(argv)
+    except SystemExit as exc:  # argparse refuses a flag's value itself
+        return int(exc.code or 0)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["keygen", "--days", "-1"],
+        ["keygen", "--days", "0"],
+        ["keygen", "--days", "nan"],
+        ["bench", "ranging", "--repeat", "0"],
+        ["bench", "ranging", "--neighbours", "0"],
+        ["bench", "sim", "--nodes", "300"],
+        ["bench", "sim", "--duration", "-1"],
+        ["bench", "daemon", "--duration", "0"],
+        ["fuzz", "wire", "--runs", "-5"],
+        ["experiment", "fig10-mismatch", "--runs", "0", "--out", "x"],
+        ["watch", "--swarm", "**", "--once", "1"],
+        ["record", "--swarm", "a b", "--out", "x.mcap"],
+        ["emulate", "dw3000", "--corrupt", "1.5"],
+    ],
+    ids=" ".join,
+)
+def test_a_bad_flag_value_is_one_line_and_exit_2(
+    argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert _exit_code(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and "error" in err[-1] and "Traceback" not in "".join(err)
+
+
+def test_an_output_file_in_a_missing_directory_is_refused_before_the_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("nodes = 3\nduration_s = 1000\n")  # would take a while to simulate
+    missing = str(tmp_path / "none" / "o.json")
+    assert main(["sim", str(scenario), "--out", missing, "--quiet"]) == 2
+    assert main(["sim", str(scenario), "--out", str(tmp_path / "o.json"), "--trace", missing]) == 2
+    assert main(["schemas", "--dir", "/proc/swarmd-schemas"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 3 and all("swarmd" in line for line in err)
+    assert not (tmp_path / "o.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("text", "says"),
+    [
+        ('[mobility]\nmodel = "trajectory"\n', "mobility.file is required"),
+        ('[mobility]\nmodel = "trajectory"\nfile = "gone.csv"\n', "gone.csv"),
+        ('nodes = 3\nmac = "tdma"\n[tdma]\nn_slots = 2\n', "n_slots (2) must be at least nodes"),
+    ],
+)
+def test_a_scenario_the_simulator_cannot_run_is_refused_at_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, says: str
+) -> None:
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(text)
+    assert main(["sim", str(scenario), "--out", str(tmp_path / "o.json"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert says in err and err.count("\n") == 1
