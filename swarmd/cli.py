@@ -929,9 +929,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--plot",
         default="swarmd-demo.png",
-        help="PNG of distance vs time (default swarmd-demo.png)",
+        help="PNG of distance vs time (default swarmd-demo.png; '': none)",
     )
-    p.add_argument("--offline", action="store_true", help="trace replay instead of processes")
+    p.add_argument(
+        "--offline", action="store_true",
+        help="a synthetic trace replayed in this process instead of processes (no router, "
+        "so --listen, --swarm and --plot do not apply)",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=1, help="random seed of --offline (default 1)")
     p.set_defaults(func=cmd_demo)
 

@@ -193,7 +193,7 @@ def test_swarmds_own_viewer_logs_in_with_a_config_file(secured: Secured) -> None
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     table = ""
     for _ in range(3):  # the router and the nodes are still starting
-        done = subprocess.run(watch + ["--once", "4"], env=env, capture_output=True, timeout=60)
+        done = subprocess.run([*watch, "--once", "4"], env=env, capture_output=True, timeout=60)
         assert done.returncode == 0, done.stderr.decode()
         table = done.stdout.decode()
         if f"swarm {SWARM}: 2 nodes, 2 alive" in table and "1->2" in table:

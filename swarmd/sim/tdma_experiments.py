@@ -325,6 +325,11 @@ FAIRNESS_RULES = (
     PackingRule("random"),
     PackingRule("degree", capped=True),
     PackingRule("random", capped=True),
+    PackingRule("dynamic"),
+    PackingRule("dynamic", held_weight=0.15),
+    PackingRule("dynamic", held_weight=0.4),
+    PackingRule("dynamic", held_weight=1.0),
+    PackingRule("dynamic", capped=True),
 )
 #: The distributed scheduler's rows: its default rule, and the one that puts fewer send
 #: slots first.
@@ -446,14 +451,19 @@ def plot_fairness(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     plt = _pyplot()
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 5))
     by_name = {r["scheduler"]: r for r in rows}
-    chain = [by_name[rule.name] for rule in FAIRNESS_RULES if not rule.capped]
+    static = [r for r in FAIRNESS_RULES if r.order != "dynamic"]
+    chain = [by_name[rule.name] for rule in static if not rule.capped]
     ax.plot([r["jain"] for r in chain], [r["LN_sS"] for r in chain], "o-", color="tab:blue",
-            label="central greedy: 2-hop degree first, + noise, random")  # fmt: skip
+            label="central greedy, fixed order: 2-hop degree first, + noise, random")  # fmt: skip
+    dynamic = [by_name[r.name] for r in FAIRNESS_RULES if r.order == "dynamic" and not r.capped]
+    ax.plot([r["jain"] for r in dynamic], [r["LN_sS"] for r in dynamic], "D-", color="tab:cyan",
+            label="central greedy, fewest free competitors (+ w × slots held) first")  # fmt: skip
     capped = [by_name[rule.name] for rule in FAIRNESS_RULES if rule.capped]
     ax.plot([r["jain"] for r in capped], [r["LN_sS"] for r in capped], "s", color="tab:green",
             label="central greedy held to §V-E's fair share")  # fmt: skip
-    for k, r in [*enumerate(chain), *enumerate(capped, start=1)]:
+    for k, r in [*enumerate(chain), *enumerate(dynamic), *enumerate(capped, start=1)]:
         label = str(r["scheduler"]).replace("degree + noise ", "noise σ ")
+        label = label.replace("dynamic + ", "w ").replace(" x held", "")
         ax.annotate(f"{label}, median {r['median']:.2g}", (r["jain"], r["LN_sS"]),
                     textcoords="offset points", xytext=(7, -11 if k % 2 else 4),
                     fontsize=7)  # fmt: skip
@@ -477,6 +487,7 @@ def plot_fairness(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     for name, colour in ((scheduler_name(Contention.PRIORITY), "tab:red"),
                          (scheduler_name(Contention.FAIR), "tab:orange"),
                          (PackingRule("degree").name, "tab:blue"),
+                         (PackingRule("dynamic", held_weight=0.15).name, "tab:cyan"),
                          (PackingRule("random").name, "tab:purple"),
                          (PackingRule("degree", capped=True).name, "tab:green")):  # fmt: skip
         ax2.plot(share, curves[name], "-", color=colour, label=name)

@@ -12,6 +12,12 @@ The order decides both how many slots are used and who gets them:
   which is what Eq. (9)'s LN_sS and Total_N_sS count;
 * ``degree`` with ``noise`` -- the 2-hop degree plus Gaussian noise of that
   standard deviation, drawn per slot: between the two;
+* ``dynamic`` -- fewest 2-hop neighbours *still able to take the slot* first,
+  re-counted after every pick (the minimum-degree greedy for independent sets,
+  near the optimum on unit-disk graphs: 32 users a slot on tdma-scalability's
+  first 1000-node layout, where the static ``degree`` order gets 29.5 and an
+  exact solver 34); with ``held_weight`` w, the key is those competitors plus
+  w times the slots the node holds already, which spreads the slots;
 * ``capped`` -- no node takes more than §V-E's fair share, 2n/card(aN²)
   (:func:`~swarmd.sim.tdma_check.fair_share_threshold`).
 
@@ -38,16 +44,19 @@ __all__ = ["PackingRule", "greedy_packing"]
 class PackingRule:
     """How :func:`greedy_packing` orders the nodes competing for a slot."""
 
-    order: Literal["random", "degree"]
+    order: Literal["random", "degree", "dynamic"]
     #: Standard deviation of the noise added to the 2-hop degree (``degree`` only).
     noise: float = 0.0
+    #: Weight of the slots already held against the competitors (``dynamic`` only).
+    held_weight: float = 0.0
     #: Hold every node to §V-E's fair share.
     capped: bool = False
 
     @property
     def name(self) -> str:
         noise = f" + noise {self.noise:g}" if self.noise else ""
-        return self.order + noise + (", capped" if self.capped else "")
+        held = f" + {self.held_weight:g} x held" if self.held_weight else ""
+        return self.order + noise + held + (", capped" if self.capped else "")
 
 
 def greedy_packing(
@@ -72,18 +81,49 @@ def greedy_packing(
     # Every node's own slot counts from the start, so that a cap leaves room for it.
     held = np.array([1 if 1 <= node <= n_slots else 0 for node in ids], dtype=np.int64)
     taken: list[list[int]] = [[] for _ in ids]
+    weights = conflict.astype(np.int32)
     for slot in range(1, n_slots + 1):
         blocked = np.zeros(count, dtype=bool)
         owner = index.get(slot)
         if owner is not None:
             taken[owner].append(slot)
             blocked |= conflict[owner]
+        if rule.order == "dynamic":
+            free = ~blocked & (held + 1 <= caps)
+            for k in _dynamic_picks(free, weights, held, rule.held_weight, rng):
+                taken[k].append(slot)
+                held[k] += 1
+            continue
         for k in _order(rule, degree, rng).tolist():
             if not blocked[k] and held[k] + 1 <= caps[k]:
                 taken[k].append(slot)
                 held[k] += 1
                 blocked |= conflict[k]
     return {node: tuple(taken[index[node]]) for node in ids}
+
+
+def _dynamic_picks(
+    free: npt.NDArray[np.bool_],
+    conflict: npt.NDArray[np.int32],
+    held: npt.NDArray[np.int64],
+    held_weight: float,
+    rng: np.random.Generator,
+) -> list[int]:
+    """The nodes that take one slot: fewest free competitors (+ w x held) first, recounted."""
+    free = free.copy()
+    # Free nodes within two hops of each node (the diagonal counts the node itself).
+    competitors = conflict[:, free].sum(axis=1) - 1
+    tie = rng.random(len(free)) * 1e-6
+    picks = []
+    while free.any():
+        candidates = np.flatnonzero(free)
+        key = competitors[candidates] + held_weight * held[candidates] + tie[candidates]
+        k = int(candidates[np.argmin(key)])
+        picks.append(k)
+        gone = free & (conflict[k] > 0)  # k and every free node within two hops of it
+        free &= ~gone
+        competitors -= conflict[:, gone].sum(axis=1)
+    return picks
 
 
 def _order(

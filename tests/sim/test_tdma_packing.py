@@ -56,20 +56,25 @@ def test_every_packing_is_conflict_free_and_the_caps_hold(seed: int) -> None:
             assert report.idle_nodes == 0, rule.name  # a greedy packing leaves nothing free
 
 
-def test_at_1000_nodes_the_bar_takes_a_packing_that_starves_the_median_node() -> None:
-    """The claim of docs/experiments.md § tdma-fairness, on tdma-scalability's first layout."""
+def test_at_1000_nodes_a_central_packing_meets_the_bar_without_starving_anyone() -> None:
+    """The claims of docs/experiments.md § tdma-fairness, on tdma-scalability's first layout."""
     positions = scale_positions(1000, layout_seed(1, 1000, 0))
     links = unit_disk_links(positions, 5.0)
 
     def figures(rule: PackingRule) -> tuple[float, float, float]:
         schedule = greedy_packing(links, 1000, rule, np.random.default_rng(0))
         report = check_schedule(positions, 5.0, schedule, n_slots=1000)
-        assert report.ok
+        assert report.ok and report.idle_nodes == 0
         ln_ss = (1 + report.mean_neighbors) * report.mean_send_slots / (1000 * SLOT_S)
-        return ln_ss, report.shares.median, report.shares.top5_share
+        return ln_ss, report.shares.median, report.shares.jain
 
-    ln_ss, median, top5 = figures(PackingRule("degree"))
-    assert ln_ss >= 0.9 / SLOT_S  # 300 slots/s: the acceptance is reachable...
-    assert median <= 2 and top5 > 0.8  # ...by leaving most nodes their own slot only
-    capped, capped_median, _ = figures(PackingRule("degree", capped=True))
-    assert capped < 250 and capped_median > 10  # held to §V-E's fair share: far below
+    # A fixed order, fewest 2-hop neighbours first, reaches the bar only by starving...
+    ln_ss, median, _ = figures(PackingRule("degree"))
+    assert ln_ss >= 0.9 / SLOT_S and median <= 2
+    # ...but re-counting the competitors still free after each pick packs more, and a
+    # small weight on the slots held shares them more evenly than the distributed rule.
+    ln_ss, median, jain = figures(PackingRule("dynamic", held_weight=0.15))
+    assert ln_ss >= 0.9 / SLOT_S and median >= 20 and jain > 0.5
+    # Weighed more, the slots are shared about evenly at the paper's Avg_sS (28.28).
+    ln_ss, median, jain = figures(PackingRule("dynamic", held_weight=1.0))
+    assert ln_ss > 280 and median >= 25 and jain > 0.8
