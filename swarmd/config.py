@@ -269,6 +269,14 @@ class WorldConfig(_Strict):
     tx_latency_s: float = Field(0.002, ge=0)
     faults: FaultsSection = FaultsSection()
 
+    @model_validator(mode="after")
+    def _check(self) -> WorldConfig:
+        if "rx" in self.medium.model_fields_set:
+            # The simulator's receive queue models a node's firmware; in the daemon each
+            # node processes its own frames as they arrive.
+            raise ValueError("medium.rx is not used by the world (a node's queue is its own)")
+        return self
+
 
 class AccessSection(_Strict):
     """Who may write where, enforced by the router (:mod:`swarmd.access`)."""

@@ -101,6 +101,11 @@ def test_cli_bad_config_exits_2_before_starting(
     assert "zenoh.mode" in err and err.count("\n") == 1
 
 
+def test_a_world_refuses_the_receive_queue_it_does_not_model() -> None:
+    with pytest.raises(ConfigError, match=r"medium\.rx is not used by the world"):
+        load(WorldConfig, None, environ={}, overrides={"medium": {"rx": {}}})
+
+
 def test_cli_invalid_toml_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "bad.toml"
     path.write_text("[node\n")

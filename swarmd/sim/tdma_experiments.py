@@ -42,7 +42,7 @@ import numpy as np
 from swarmd.mac.tdma import Contention, TdmaConfig, slots_of
 from swarmd.sim.parallel import run_parallel
 from swarmd.sim.tdma_check import check_schedule, unit_disk_links
-from swarmd.sim.tdma_packing import PackingRule, greedy_packing
+from swarmd.sim.tdma_packing import PackingRule, greedy_packing, most_users
 from swarmd.sim.tdma_slots import FrameSnapshot, SlotRun, SlotSimulation, settled_frame
 
 if TYPE_CHECKING:
@@ -314,8 +314,10 @@ def plot_scalability(rows: list[Row], series: dict[str, Any], path: Path) -> Non
 
 # -- tdma-fairness ------------------------------------------------------------------------------
 
-#: The central references of :mod:`swarmd.sim.tdma_packing`, from the tightest packing (fewest
-#: 2-hop neighbours first) through noisier orders to a random one, and both held to §V-E.
+#: The central references of :mod:`swarmd.sim.tdma_packing`: fixed orders from fewest 2-hop
+#: neighbours first through noisier ones to a random one; the dynamic order (fewest free
+#: competitors first, re-counted) from the most slots to the most even share; and three held
+#: to §V-E.
 FAIRNESS_RULES = (
     PackingRule("degree"),
     PackingRule("degree", noise=2),
@@ -442,14 +444,30 @@ def tdma_fairness(runs: int, seed: int, quick: bool, progress: bool) -> Outcome:
         )
         lorenz_curves[name] = lorenz(mine[0]["counts"])
     paper = PAPER_TABLE3.get(nodes, {})
-    return rows, {"lorenz_run0": lorenz_curves, "paper": paper}
+    exact = _exact_reference(nodes, layout_seed(seed, nodes, 0))
+    return rows, {"lorenz_run0": lorenz_curves, "paper": paper, "exact_run0": exact}
+
+
+#: Slots of the first layout whose users the exact solver counts (a few seconds each).
+EXACT_SLOTS = 10
+
+
+def _exact_reference(nodes: int, layout: int) -> dict[str, list[int]]:
+    """Users of the first slots of a layout: the exact optimum beside two greedy packings."""
+    links = unit_disk_links(scale_positions(nodes, layout), RANGE_M)
+    slots = list(range(1, EXACT_SLOTS + 1))
+    out: dict[str, list[int]] = {"slots": slots, "exact": [most_users(links, s) for s in slots]}
+    for rule in (PackingRule("dynamic"), PackingRule("degree")):
+        schedule = greedy_packing(links, nodes, rule, np.random.default_rng(layout))
+        out[rule.name] = [sum(s in held for held in schedule.values()) for s in slots]
+    return out
 
 
 def plot_fairness(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     from swarmd.sim.experiments import _pyplot, _save
 
     plt = _pyplot()
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 5))
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 6.5))
     by_name = {r["scheduler"]: r for r in rows}
     static = [r for r in FAIRNESS_RULES if r.order != "dynamic"]
     chain = [by_name[rule.name] for rule in static if not rule.capped]
@@ -481,7 +499,7 @@ def plot_fairness(rows: list[Row], series: dict[str, Any], path: Path) -> None:
     nodes = rows[0]["N_Nodes"]
     ax.set_title(f"{nodes} nodes: channel use against fairness (mean of {rows[0]['runs']} layouts)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower left")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2)
     share = [k / (LORENZ_POINTS - 1) for k in range(LORENZ_POINTS)]
     curves = series["lorenz_run0"]
     for name, colour in ((scheduler_name(Contention.PRIORITY), "tab:red"),

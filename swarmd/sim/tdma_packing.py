@@ -8,8 +8,8 @@ The order decides both how many slots are used and who gets them:
 
 * ``random`` -- a fresh random order per slot, as a random sequential packing;
 * ``degree`` -- fewest 2-hop neighbours first (ties at random per slot): the
-  classic heuristic for large independent sets, so the most slots in total,
-  which is what Eq. (9)'s LN_sS and Total_N_sS count;
+  classic static heuristic for large independent sets, the most slots of the
+  fixed orders (what Eq. (9)'s LN_sS and Total_N_sS count);
 * ``degree`` with ``noise`` -- the 2-hop degree plus Gaussian noise of that
   standard deviation, drawn per slot: between the two;
 * ``dynamic`` -- fewest 2-hop neighbours *still able to take the slot* first,
@@ -37,7 +37,7 @@ import numpy.typing as npt
 
 from swarmd.sim.tdma_check import fair_share_threshold, within_two_hops
 
-__all__ = ["PackingRule", "greedy_packing"]
+__all__ = ["PackingRule", "greedy_packing", "most_users"]
 
 
 @dataclass(frozen=True)
@@ -134,3 +134,34 @@ def _order(
     if rule.noise:
         return np.argsort(degree + rng.normal(0.0, rule.noise, len(degree)), kind="stable")
     return np.lexsort((rng.random(len(degree)), degree))
+
+
+def most_users(links: Mapping[int, frozenset[int]], owner: int, time_limit_s: float = 60.0) -> int:
+    """The most nodes that can share the slot ``owner`` owns: an exact optimum, for reference.
+
+    A maximum independent set of the 2-hop conflict graph containing the owner, as an
+    integer program solved by HiGHS (``scipy.optimize.milp``): one constraint per node,
+    at most one user in its closed neighbourhood (two users within two hops share a
+    neighbour or are neighbours). A few seconds per slot at 1000 nodes; ``ValueError``
+    if the solver stops at ``time_limit_s`` without a proven optimum.
+    """
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    from scipy.sparse import csr_matrix
+
+    ids = sorted(links)
+    index = {node: k for k, node in enumerate(ids)}
+    rows = [index[v] for v in ids for _ in range(len(links[v]) + 1)]
+    cols = [index[u] for v in ids for u in (v, *links[v])]
+    neighbourhoods = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(ids), len(ids)))
+    lower = np.zeros(len(ids))
+    lower[index[owner]] = 1.0
+    result = milp(
+        -np.ones(len(ids)),
+        constraints=LinearConstraint(neighbourhoods, -np.inf, 1.0),
+        integrality=np.ones(len(ids)),
+        bounds=Bounds(lower, np.ones(len(ids))),
+        options={"time_limit": time_limit_s},
+    )
+    if result.status != 0:
+        raise ValueError(f"no proven optimum for slot {owner}: {result.message}")
+    return round(-float(result.fun))

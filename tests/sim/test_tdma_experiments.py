@@ -55,17 +55,21 @@ def test_multihop_quick(tmp_path: Path) -> None:
 def test_fairness_quick(tmp_path: Path) -> None:
     rows = {str(r["scheduler"]): r for r in _rows("tdma-fairness", tmp_path)}
     assert list(rows)[:2] == ["swarmd, priority contention", "swarmd, fair contention"]
-    assert len(rows) == 10
+    assert len(rows) == 15
     for row in rows.values():
         assert row["conflict_free_runs"] == row["own_slot_kept_runs"] == row["runs"] == 1
         assert 0 < float(row["jain"]) <= 1  # type: ignore[arg-type]
-    # The tightest packing uses the most slots, and the capped ones keep §V-E.
-    assert rows["degree"]["LN_sS"] >= rows["random"]["LN_sS"]  # type: ignore[operator]
-    assert rows["degree, capped"]["above_fair_share"] == 0
-    assert rows["random, capped"]["above_fair_share"] == 0
+    # Re-counting packs tighter than a fixed order, which beats a random one; the capped
+    # ones keep §V-E.
+    ln = {name: float(row["LN_sS"]) for name, row in rows.items()}  # type: ignore[arg-type]
+    assert ln["dynamic"] >= ln["degree"] >= ln["random"]
+    for name in ("degree, capped", "random, capped", "dynamic, capped"):
+        assert rows[name]["above_fair_share"] == 0
     doc = json.loads((tmp_path / "result.json").read_text())
     curve = doc["series"]["lorenz_run0"]["swarmd, fair contention"]
     assert len(curve) == 101 and curve[0] == 0 and curve[-1] == 1
+    exact = doc["series"]["exact_run0"]
+    assert all(g <= e for g, e in zip(exact["dynamic"], exact["exact"], strict=True))
 
 
 def test_bench_tdma_command() -> None:

@@ -7,7 +7,7 @@ import pytest
 
 from swarmd.sim.tdma_check import check_schedule, fair_share_threshold, slot_shares, unit_disk_links
 from swarmd.sim.tdma_experiments import FAIRNESS_RULES, SLOT_S, layout_seed, scale_positions
-from swarmd.sim.tdma_packing import PackingRule, greedy_packing
+from swarmd.sim.tdma_packing import PackingRule, greedy_packing, most_users
 
 # A line 1 - 2 - 3 - 4, 4 m apart, range 5 m: 1 and 4 are three hops apart.
 LINE = {1: (0.0, 0.0), 2: (4.0, 0.0), 3: (8.0, 0.0), 4: (12.0, 0.0)}
@@ -19,6 +19,19 @@ def test_degree_first_gives_the_ends_of_a_line_each_others_slot() -> None:
     assert schedule == {1: (1, 4), 2: (2,), 3: (3,), 4: (1, 4)}
     report = check_schedule(LINE, 5.0, schedule, n_slots=4)
     assert report.ok and report.idle_nodes == 0 and report.multiplexed == 2
+
+
+def test_the_exact_optimum_bounds_every_packing_slot_by_slot() -> None:
+    assert [most_users(unit_disk_links(LINE, 5.0), s) for s in (1, 2, 3, 4)] == [2, 1, 1, 2]
+    positions = scale_positions(120, 7)
+    links = unit_disk_links(positions, 5.0)
+    best = [most_users(links, s) for s in range(1, 121)]
+    for rule in (PackingRule("dynamic"), PackingRule("degree"), PackingRule("random")):
+        schedule = greedy_packing(links, 120, rule, np.random.default_rng(7))
+        users = [sum(s in held for held in schedule.values()) for s in range(1, 121)]
+        assert all(u <= b for u, b in zip(users, best, strict=True)), rule.name
+    dynamic = greedy_packing(links, 120, PackingRule("dynamic"), np.random.default_rng(7))
+    assert sum(len(h) for h in dynamic.values()) >= 0.95 * sum(best)  # near the optimum
 
 
 def test_slot_shares() -> None:
