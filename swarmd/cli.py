@@ -293,13 +293,30 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
             )
     except ValueError as exc:
         raise InputError(str(exc)) from exc
+    if args.check:
+        for config in configs:
+            _check_zenoh(config.zenoh)
+        names = ", ".join(str(c.node.address) for c in configs)
+        nodes = f"node{'s' if len(configs) > 1 else ''} {names}"
+        out.write(f"swarmd run: configuration ok (swarm {configs[0].swarm}, {nodes})\n")
+        return EXIT_OK
     _enter_realtime(args)
     return _serve(run_nodes(configs))
 
 
+def _check_zenoh(section: Any) -> None:
+    """Build the zenoh configuration of a section without opening a session (``--check``)."""
+    from swarmd.config import zenoh_config
+
+    try:
+        zenoh_config(section)
+    except Exception as exc:  # zenoh refuses a key path or a value: ZError, ValueError
+        raise InputError(f"zenoh: {exc}") from None
+
+
 def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.config import WorldConfig
-    from swarmd.world import run_world
+    from swarmd.world import World, run_world
 
     overrides = _zenoh_overrides(args)
     if args.swarm:
@@ -307,6 +324,14 @@ def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
     if args.nodes is not None:
         overrides["nodes"] = args.nodes
     config = _load_config(WorldConfig, args, overrides)
+    try:  # a pure constructor: it reads the trajectory file and checks the drones
+        World(config)
+    except (ValueError, OSError) as exc:
+        raise InputError(f"world configuration: {exc}") from None
+    if args.check:
+        _check_zenoh(config.zenoh)
+        out.write(f"swarmd world: configuration ok (swarm {config.swarm}, {config.nodes} nodes)\n")
+        return EXIT_OK
     _enter_realtime(args)
     return _serve(run_world(config))
 
@@ -316,6 +341,10 @@ def cmd_router(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.daemon import run_router
 
     config = _load_config(RouterConfig, args, _zenoh_overrides(args))
+    if args.check:
+        _check_zenoh(config.zenoh)
+        out.write(f"swarmd router: configuration ok (listen {', '.join(config.zenoh.listen)})\n")
+        return EXIT_OK
     _enter_realtime(args)
     return _serve(run_router(config))
 
@@ -699,6 +728,13 @@ def build_parser() -> argparse.ArgumentParser:
                 help="zenoh endpoint to listen on (repeatable)",
             )  # fmt: skip
 
+    def check_flag(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--check", action="store_true",
+            help="validate the configuration (file, environment, flags, backend options, zenoh "
+            "settings) and exit: 0 if it would start, 2 with the error (for ExecStartPre=)",
+        )  # fmt: skip
+
     def realtime_flag(p: argparse.ArgumentParser) -> None:
         p.add_argument(
             "--realtime", type=int, default=None, metavar="PRIO",
@@ -729,6 +765,7 @@ def build_parser() -> argparse.ArgumentParser:
     zenoh_flags(p, listen=True)
     p.add_argument("--mode", choices=["client", "peer"], default=None, help="zenoh mode")
     realtime_flag(p)
+    check_flag(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -745,6 +782,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     zenoh_flags(p)
     realtime_flag(p)
+    check_flag(p)
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser(
@@ -756,6 +794,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="router configuration (TOML)")
     zenoh_flags(p, listen=True)
     realtime_flag(p)
+    check_flag(p)
     p.set_defaults(func=cmd_router)
 
     def viewer_flags(p: argparse.ArgumentParser) -> None:

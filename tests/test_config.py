@@ -124,6 +124,23 @@ def test_cli_invalid_toml_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[
         assert "not UTF-8" in err and err.count("\n") == 1
 
 
+def test_check_validates_without_starting(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["run", "--config", str(ROOT / "configs" / "node.example.toml"), "--check"]) == 0
+    assert main(["run", "--address", "1-3", "--check"]) == 0
+    assert main(["world", "--config", str(ROOT / "configs" / "world.example.toml"), "--check"]) == 0
+    assert main(["router", "--listen", "tcp/127.0.0.1:7447", "--check"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[1] == "swarmd run: configuration ok (swarm demo, nodes 1, 2, 3)"
+    assert all("configuration ok" in line for line in out) and len(out) == 4
+    bad = tmp_path / "w.toml"
+    bad.write_text('[mobility]\nmodel = "trajectory"\nfile = "gone.csv"\n')
+    assert main(["world", "--config", str(bad), "--check"]) == 2
+    err = capsys.readouterr().err
+    assert "world configuration" in err and "gone.csv" in err and err.count("\n") == 1
+
+
 @pytest.mark.parametrize(
     ("backend", "table"),
     [("zenoh", "[backends.zenoh]\ntx_led_s = 0.01\n"),
@@ -134,9 +151,10 @@ def test_a_bad_backend_option_exits_2_before_waiting_for_a_router(
 ) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(f'[node]\naddress = 2\nbackend = "{backend}"\n{table}')
-    assert main(["run", "--config", str(path)]) == 2
-    err = capsys.readouterr().err
-    assert f"backends.{backend}" in err and err.count("\n") == 1
+    for check in ([], ["--check"]):
+        assert main(["run", "--config", str(path), *check]) == 2
+        err = capsys.readouterr().err
+        assert f"backends.{backend}" in err and err.count("\n") == 1
 
 
 def test_security_settings_reach_zenoh_and_half_settings_are_refused(tmp_path: Path) -> None:
