@@ -130,7 +130,7 @@ def _spawn_router(
             except TimeoutError:
                 pass
             if router.poll() is not None:
-                raise RuntimeError(f"{_command(router)!r} stopped early, so the demo did")
+                raise RuntimeError(f"{_command(router)!r} stopped early; so does the demo")
         raise RuntimeError(f"{_command(router)!r} was not listening after {timeout_s:g} s")
 
 
@@ -173,9 +173,19 @@ async def _first_exit(procs: list[subprocess.Popen[bytes]]) -> subprocess.Popen[
 
 
 def run_live_demo(
-    *, nodes: int, duration_s: float, listen: str, swarm: str, out: TextIO, plot: Path | None
+    *,
+    nodes: int,
+    duration_s: float,
+    listen: str,
+    swarm: str,
+    out: TextIO,
+    plot: Path | None,
+    err: TextIO = sys.stderr,
 ) -> int:
-    """``swarmd demo``: a virtual swarm of ``nodes`` processes for ``duration_s``, then a report."""
+    """``swarmd demo``: a virtual swarm of ``nodes`` processes for ``duration_s``, then a report.
+
+    The report goes to ``out``; why the demo stopped early, if it did, to ``err``.
+    """
     import asyncio
 
     endpoint = listen
@@ -202,17 +212,17 @@ def run_live_demo(
             out.flush()
             asyncio.run(_collect(endpoint, swarm, nodes, duration_s, samples, truth, procs))
         except RuntimeError as exc:
-            out.write(f"swarmd demo: {exc}\n")
+            err.write(f"swarmd demo: {exc}\n")
         finally:  # the world and nodes first, while their router still carries their goodbyes
             stop_processes(procs[1:])
             stop_processes(procs[:1])
         failed = [p for p in procs if p.returncode not in (0, -signal.SIGTERM)]
         for proc in failed:
-            out.write(f"{_command(proc)!r} exited with {proc.returncode}\n")
+            err.write(f"swarmd demo: {_command(proc)!r} exited with {proc.returncode}\n")
         if failed:
             for log in (router_log, others_log):
                 if tail := _tail(log):
-                    out.write(tail + "\n")
+                    err.write(tail + "\n")
     _summarise(samples, truth, out)
     if plot is not None and samples:
         _plot_live(samples, truth, plot)
@@ -243,7 +253,7 @@ async def _collect(
     exited.add_done_callback(lambda _: gone.set())
     session = await open_session(ZenohSection(connect=[endpoint]), gone)
     if session is None:
-        raise RuntimeError(f"{_command(exited.result())!r} stopped early, so the demo did")
+        raise RuntimeError(f"{_command(exited.result())!r} stopped early; so does the demo")
     loop = asyncio.get_running_loop()
 
     def on_range(sample: Any) -> None:
@@ -286,7 +296,7 @@ async def _collect(
             for sub in subs:
                 sub.undeclare()
         if exited.done():
-            raise RuntimeError(f"{_command(exited.result())!r} stopped early, so the demo did")
+            raise RuntimeError(f"{_command(exited.result())!r} stopped early; so does the demo")
     finally:
         up.cancel()
         exited.cancel()

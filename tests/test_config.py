@@ -138,7 +138,9 @@ def test_check_validates_without_starting(
     bad.write_text('[mobility]\nmodel = "trajectory"\nfile = "gone.csv"\n')
     assert main(["world", "--config", str(bad), "--check"]) == 2
     err = capsys.readouterr().err
-    assert "world configuration" in err and "gone.csv" in err and err.count("\n") == 1
+    assert (
+        "world configuration: mobility.file" in err and "gone.csv" in err and err.count("\n") == 1
+    )
 
 
 @pytest.mark.parametrize(

@@ -123,16 +123,18 @@ def _demo(endpoint: str, nodes: int, duration_s: float, tmp: Path) -> subprocess
     return subprocess.Popen([sys.executable, "-m", "swarmd", "demo", "--nodes", str(nodes),
                              "--duration", str(duration_s), "--listen", endpoint,
                              "--plot", str(tmp / f"demo-{nodes}.png")],
-                            stdout=subprocess.PIPE, start_new_session=True)  # fmt: skip
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)  # fmt: skip
 
 
 def _finish(demo: subprocess.Popen[bytes], timeout: float) -> str:
+    """The demo's report (stdout), then why it stopped early if it did (stderr)."""
     try:
-        stdout, _ = demo.communicate(timeout=timeout)
+        stdout, stderr = demo.communicate(timeout=timeout)
     finally:  # the demo's router, world and nodes too, whatever happened
         with contextlib.suppress(ProcessLookupError):
             os.killpg(demo.pid, signal.SIGKILL)
-    return stdout.decode()
+    return stdout.decode() + (stderr or b"").decode()
 
 
 def test_a_second_demo_on_a_taken_endpoint_stops_at_once_and_leaves_the_first_alone(

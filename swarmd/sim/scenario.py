@@ -255,7 +255,10 @@ class MobilitySection(_Strict):
         path = Path(self.file)
         if base_dir is not None and not path.is_absolute():
             path = base_dir / path
-        return mob.Trajectory.from_csv(path)
+        try:
+            return mob.Trajectory.from_csv(path)
+        except OSError as exc:
+            raise ValueError(f"mobility.file: {path}: {exc.strerror or exc}") from None
 
 
 class Scenario(_Strict):
