@@ -183,6 +183,21 @@ class BackendHealth:
         }
 
 
+def emit_event(
+    events: asyncio.Queue[BackendEvent], event: BackendEvent, limit: int, health: BackendHealth
+) -> None:
+    """Queue ``event`` for the runtime; a received frame that finds ``limit`` queued is dropped.
+
+    Only received frames are ever dropped ("queue-overflow"): a TX-done or a state change
+    is what the runtime's accounting rests on, and there are few of them (one per frame
+    handed over, one per link change), so they always go in, even past the limit.
+    """
+    if isinstance(event, RxFrame) and events.qsize() >= limit:
+        health.drop("queue-overflow")
+        return
+    events.put_nowait(event)
+
+
 class Backend(Protocol):
     """A radio. All methods are called from the event loop's thread.
 

@@ -76,6 +76,7 @@ from swarmd.backends.base import (
     SensorEvent,
     StateChanged,
     TxDone,
+    emit_event,
 )
 from swarmd.backends.crtp_frames import (
     APP_PROTOCOL_VERSION,
@@ -164,7 +165,8 @@ class CrazyflieConfig(BaseModel):
     tx_queue_packets: int = Field(128, ge=16, le=4096)
     #: An RX message whose fragments did not all arrive within this is dropped, s.
     reassembly_timeout_s: float = Field(0.05, gt=0)
-    #: Event queue length beyond which the oldest event is dropped ("queue-overflow").
+    #: Queued events beyond which a received frame is dropped ("queue-overflow";
+    #: :func:`~swarmd.backends.base.emit_event`).
     max_queue: int = Field(10_000, ge=1)
     #: Directory for cflib's TOC cache (reconnects skip the TOC download); None: no cache.
     toc_cache_dir: str | None = None
@@ -447,6 +449,8 @@ class CrazyflieBackend:
         self._next_handle = 1
         #: Outstanding handles -> monotonic deadline for their TX_DONE.
         self._pending: dict[int, float] = {}
+        #: Whether the link has been UP before (only then is UP again a reconnection).
+        self._was_up = False
         #: (radio clock, monotonic time it was read) of the freshest stamp.
         self._clock: tuple[int, float] | None = None
         self._odometry: Odometry | None = None
@@ -484,6 +488,9 @@ class CrazyflieBackend:
             await asyncio.to_thread(link.close)
         self.health.state = BackendState.DOWN
         self.health.detail = "closed"
+        pending, self._pending = self._pending, {}
+        for handle in pending:
+            self._fail(handle, "backend-down")
 
     # ---------------------------------------------------------------- radio
 
@@ -658,8 +665,9 @@ class CrazyflieBackend:
 
     def _up(self) -> None:
         health = self.health
-        if health.state is BackendState.DOWN:
-            health.reconnects += 1
+        if self._was_up and health.state is not BackendState.UP:
+            health.reconnects += 1  # (DOWN before the first connection is no reconnection)
+        self._was_up = True
         health.state = BackendState.UP
         health.detail = ""
         self._emit(StateChanged(BackendState.UP, f"connected to {self.config.uri}"))
@@ -769,11 +777,7 @@ class CrazyflieBackend:
             dropped.clear()
 
     def _emit(self, event: BackendEvent) -> None:
-        events = self.events
-        events.put_nowait(event)
-        if events.qsize() > self.config.max_queue:
-            events.get_nowait()
-            self.health.drop("queue-overflow")
+        emit_event(self.events, event, self.config.max_queue, self.health)
 
     def _emit_sensor(self, event: SensorEvent) -> None:
         events = self.sensor_events

@@ -54,6 +54,7 @@ from swarmd.backends.base import (
     RxFrame,
     StateChanged,
     TxDone,
+    emit_event,
 )
 from swarmd.config import ConfigError
 from swarmd.sim.clock import TICKS_PER_S
@@ -139,7 +140,8 @@ class SerialOptions(_Strict):
     tx_timeout_s: float = Field(0.5, gt=0, le=60)
     #: Frames waiting for the port; more are refused "busy".
     tx_queue: int = Field(32, ge=1, le=4096)
-    #: Event queue length beyond which the oldest event is dropped ("queue-overflow").
+    #: Queued events beyond which a received frame is dropped ("queue-overflow";
+    #: :func:`~swarmd.backends.base.emit_event`).
     max_queue: int = Field(10_000, ge=1)
     radio: RadioSettings = RadioSettings()
 
@@ -350,11 +352,7 @@ class SerialBackend:
     # ---------------------------------------------------------------- state
 
     def _emit(self, event: BackendEvent) -> None:
-        events = self.events
-        events.put_nowait(event)
-        if events.qsize() > self.options.max_queue:
-            events.get_nowait()
-            self.health.drop("queue-overflow")
+        emit_event(self.events, event, self.options.max_queue, self.health)
 
     def _fail(self, handle: int, status: str) -> None:
         failed = self.health.tx_failed
@@ -368,10 +366,10 @@ class SerialBackend:
         while not self._txq.empty():
             self._fail(self._txq.get_nowait()[0], "backend-down")
 
-    def _set_state(self, state: BackendState, detail: str) -> None:
+    def _set_state(self, state: BackendState, detail: str, *, reconnected: bool = True) -> None:
         health = self.health
         if state is not health.state:
-            if state is BackendState.UP and self._was_up:
+            if state is BackendState.UP and self._was_up and reconnected:
                 health.reconnects += 1
             health.state = state
             if state is BackendState.UP:
@@ -469,9 +467,16 @@ class SerialBackend:
 
     async def _handshake(self, link: _Link) -> None:
         opts = self.options
-        self._nonce = nonce = (self._nonce + 1) & _U32
-        hello = sp.Hello(nonce, max(1, round(opts.heartbeat_interval_s * 1000)))
-        frame = await self._request(link, hello, sp.MsgType.HELLO_ACK, nonce, _HELLO_ATTEMPTS)
+        frame = None
+        for _ in range(_HELLO_ATTEMPTS):
+            # Each HELLO starts a session: a fresh nonce, so that a late answer to the last
+            # one is not taken for this one, and our seq from 0 (docs/serial-protocol.md §2).
+            self._nonce = nonce = (self._nonce + 1) & _U32
+            link.tx_seq = 0
+            hello = sp.Hello(nonce, max(1, round(opts.heartbeat_interval_s * 1000)))
+            frame = await self._request(link, hello, sp.MsgType.HELLO_ACK, nonce, 1)
+            if frame is not None:
+                break
         if frame is None:
             raise _SessionEnd(f"no answer to HELLO on {opts.port} (is the module's firmware up?)")
         ack = frame.msg
@@ -487,6 +492,8 @@ class SerialBackend:
             raise _SessionEnd("no answer to CONFIG")
         cack = frame.msg
         assert isinstance(cack, sp.ConfigAck)
+        if cack.status is sp.ConfigStatus.DRIVER_ERROR:  # PLL or calibration: try again
+            raise _SessionEnd("the module's radio driver failed to apply the configuration")
         if cack.status is not sp.ConfigStatus.OK:
             what = cack.field_name or "unknown field"
             reason = cack.status.name.lower().replace("_", "-")
@@ -640,8 +647,9 @@ class SerialBackend:
         radio_ok = bool(msg.flags & sp.HB_RADIO_OK)
         if radio_ok != self._radio_ok:
             self._radio_ok = radio_ok
-            if radio_ok:
-                self._set_state(BackendState.UP, f"{self.options.port}: the module's radio is back")
+            if radio_ok:  # the same session, not a reconnection
+                detail = f"{self.options.port}: the module's radio is back"
+                self._set_state(BackendState.UP, detail, reconnected=False)
             else:
                 self._set_state(BackendState.DOWN, "the module reports its radio not ready")
                 pending, self._pending = self._pending, {}

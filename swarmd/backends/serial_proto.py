@@ -688,11 +688,11 @@ def decode_frame(encoded: bytes, *, version: int = VERSION) -> Frame:
         raise SerialDecodeError("bad-length", f"payload {have} bytes, header says {length}")
     if crc32(raw[:-CRC_SIZE]) != int.from_bytes(raw[-CRC_SIZE:], "little"):
         raise SerialDecodeError("bad-crc")
+    if ver != version and mtype not in _ANY_VERSION:  # another version may have other types
+        raise SerialDecodeError("bad-version", f"version {ver}")
     parse = _PARSERS.get(mtype)
     if parse is None:
         raise SerialDecodeError("unknown-type", f"type {mtype:#04x}")
-    if ver != version and mtype not in _ANY_VERSION:
-        raise SerialDecodeError("bad-version", f"version {ver}")
     payload = raw[HEADER_SIZE:-CRC_SIZE]
     try:
         msg = parse(payload)

@@ -65,6 +65,7 @@ from swarmd.backends.base import (
     SensorEvent,
     StateChanged,
     TxDone,
+    emit_event,
 )
 from swarmd.backends.medium_wire import (
     AirRecord,
@@ -94,7 +95,8 @@ OPTIONS: Final[dict[str, float | int]] = {
     "tx_lead_s": 0.005,
     #: A TxDone that has not come this long after the expected TX time is a "timeout", s.
     "tx_timeout_s": 1.0,
-    #: Event queue length beyond which the oldest event is dropped ("queue-overflow").
+    #: Queued events beyond which a received frame is dropped ("queue-overflow";
+    #: :func:`~swarmd.backends.base.emit_event`).
     "max_queue": 10_000,
 }
 
@@ -419,11 +421,7 @@ class ZenohMediumBackend:
     # ---------------------------------------------------------------- internals
 
     def _emit(self, event: BackendEvent) -> None:
-        events = self.events
-        events.put_nowait(event)
-        if events.qsize() > self._max_queue:
-            events.get_nowait()
-            self.health.drop("queue-overflow")
+        emit_event(self.events, event, self._max_queue, self.health)
 
     def _fail(self, handle: int, status: str) -> None:
         failed = self.health.tx_failed

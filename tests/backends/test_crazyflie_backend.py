@@ -260,6 +260,35 @@ async def test_crazyflie_that_goes_away_and_comes_back() -> None:
             await again.close()
 
 
+async def test_a_first_connection_after_waiting_is_no_reconnection_and_close_fails_the_rest() -> (
+    None
+):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    backend = CrazyflieBackend({"uri": f"udp://127.0.0.1:{port}", **FAST}, swarm="t", address=3)
+    fake = FakeCrazyflie(LoopbackRadio(), address=3, port=port)
+    try:
+        await backend.start()
+        await asyncio.sleep(0.5)  # nobody there yet: attempts fail
+        await fake.start()
+        state = await next_event(backend.events, StateChanged, timeout=10.0)
+        while state.state is not BackendState.UP:  # the failed attempts' DOWN
+            state = await next_event(backend.events, StateChanged, timeout=10.0)
+        assert backend.health.reconnects == 0
+        fake.silence(5.0)  # the frame goes out, its TX-done never comes back
+        handle = backend.transmit(b"unanswered")
+        await asyncio.sleep(0.05)
+        await backend.close()
+        assert await next_event(backend.events, TxDone) == TxDone(handle, None, "backend-down")
+        assert backend.health.tx_failed == {"backend-down": 1}
+    finally:
+        await backend.close()
+        await fake.close()
+
+
 async def test_lossy_link_counters_stay_consistent() -> None:
     async with linked({"faults": Faults(drop=0.15)}, tx_timeout_s=0.3) as (fake, backend):
         radio = fake.radio

@@ -8,6 +8,7 @@ exactly what the test asked for.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -365,6 +366,42 @@ async def test_a_radio_fault_reported_by_the_module_takes_the_backend_down(
         await r.until_state(BackendState.UP, 2.0)
         assert (await r.tx(b"x")).status == "ok"
         assert r.emulator.received["Hello"] == 1  # the link itself never broke
+        assert r.backend.health.reconnects == 0  # so it is not a reconnection
+
+
+async def test_each_hello_starts_afresh_with_its_own_nonce_and_seq_0() -> None:
+    """So that a late HELLO_ACK to an earlier attempt is not taken for the latest one."""
+    import os
+    import tty
+
+    module, port = os.openpty()
+    tty.setraw(module)
+    tty.setraw(port)
+    os.set_blocking(module, False)
+    heard: list[sp.Frame] = []
+    decoder = sp.FrameDecoder()
+
+    def read() -> None:
+        with contextlib.suppress(BlockingIOError):
+            heard.extend(decoder.feed(os.read(module, 4096)))
+
+    loop = asyncio.get_running_loop()
+    loop.add_reader(module, read)
+    backend = SerialBackend(
+        {"port": os.ttyname(port), **FAST, "handshake_timeout_s": 0.1, "reconnect_min_s": 0.4},
+        swarm="t", address=3,
+    )  # fmt: skip
+    try:
+        await backend.start()
+        await wait_for(lambda: len(heard) >= 3, 5.0, "three HELLOs")
+    finally:
+        await backend.close()
+        loop.remove_reader(module)
+        os.close(module)
+        os.close(port)
+    hellos = [f for f in heard[:3] if isinstance(f.msg, sp.Hello)]
+    assert [f.seq for f in hellos] == [0, 0, 0]
+    assert len({f.msg.nonce for f in hellos if isinstance(f.msg, sp.Hello)}) == 3
 
 
 async def test_a_second_backend_cannot_take_a_port_in_use(tmp_path: Path) -> None:

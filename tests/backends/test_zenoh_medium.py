@@ -107,10 +107,14 @@ async def test_down_timeout_overflow_and_close_with_a_fake_session() -> None:
     assert session.entities[0].puts  # the TX request went out
     assert await next_event(b, TxDone) == TxDone(2, None, "timeout")  # nobody answered
     assert b.health.tx_failed == {"backend-down": 1, "timeout": 1}
-    # An unbounded queue that counts: past max_queue the oldest event goes.
+    # Past max_queue, received frames are dropped and counted; TX outcomes never are.
+    for i in range(5):
+        b._emit(RxFrame(bytes([i]), i))
     for handle in range(10, 15):
         b._fail(handle, "busy")
-    assert [e.handle for e in drain(b) if isinstance(e, TxDone)] == [12, 13, 14]
+    events = drain(b)
+    assert [e.data for e in events if isinstance(e, RxFrame)] == [b"\x00", b"\x01", b"\x02"]
+    assert [e.handle for e in events if isinstance(e, TxDone)] == [10, 11, 12, 13, 14]
     assert b.health.dropped["queue-overflow"] == 2
     await b.close()
     await b.close()  # idempotent
