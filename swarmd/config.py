@@ -110,6 +110,14 @@ class AuthSection(_Strict):
     def _complete(self) -> AuthSection:
         if self.enabled and (self.key_file is None or self.counter_file is None):
             raise ValueError("enabled needs key_file and counter_file")
+        counter = self.counter_file
+        if self.enabled and counter is not None:
+            # Checked now: a start that fails on it later would be restarted forever.
+            if not counter.exists() and not counter.parent.is_dir():
+                raise ValueError(f"counter_file: no directory {str(counter.parent)!r}")
+            where = counter if counter.exists() else counter.parent
+            if not os.access(where, os.W_OK):
+                raise ValueError(f"counter_file: {str(where)!r} is not writable")
         return self
 
 
@@ -478,8 +486,13 @@ def zenoh_config(section: ZenohSection) -> Any:
     if section.listen:
         cfg.insert_json5("listen/endpoints", json.dumps(section.listen))
     if section.mode == "client":
-        # Wait for routers that are not up yet, and keep retrying after they go away.
+        # Wait for routers that are not up yet, and keep retrying after they go away:
+        # every second at most (zenoh's default backs off to 4 s, so a router back after a
+        # long outage took 4 s to be found again).
         cfg.insert_json5("connect/timeout_ms", "-1")
+        cfg.insert_json5(
+            "connect/retry", "{period_init_ms: 500, period_max_ms: 1000, period_increase_factor: 2}"
+        )
     if section.mode == "router":
         # Do not wait half a second for peers at start-up: routers are found by endpoint.
         cfg.insert_json5("scouting/delay", "0")

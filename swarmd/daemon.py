@@ -170,9 +170,14 @@ async def open_session(
     note = None
     if announce is not None and section.mode == "client" and section.connect:
         line = waiting_line(announce, section.connect)
-        note = asyncio.get_running_loop().call_later(
-            WAITING_NOTE_S, lambda: print(line, file=sys.stderr, flush=True)
-        )
+
+        def say() -> None:  # on stderr, and in systemctl status under systemd
+            from swarmd.sdnotify import Notifier
+
+            print(line, file=sys.stderr, flush=True)
+            Notifier().status(line)
+
+        note = asyncio.get_running_loop().call_later(WAITING_NOTE_S, say)
     try:
         if stop is not None:
             stopping: asyncio.Future[Any] = asyncio.ensure_future(stop.wait())

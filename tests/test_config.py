@@ -101,6 +101,23 @@ def test_cli_bad_config_exits_2_before_starting(
     assert "zenoh.mode" in err and err.count("\n") == 1
 
 
+def test_an_unusable_counter_file_is_a_configuration_error(tmp_path: Path) -> None:
+    from swarmd.keys import new_key_entry
+
+    keys = tmp_path / "keys.toml"
+    keys.write_text(new_key_entry(1))
+
+    def auth(counter: Path) -> dict[str, object]:
+        section = {"enabled": True, "key_file": str(keys), "counter_file": str(counter)}
+        return {"node": {"address": 1}, "auth": section}
+
+    load(NodeConfig, None, environ={}, overrides=auth(tmp_path / "counter"))  # created later
+    with pytest.raises(ConfigError, match="counter_file: no directory"):
+        load(NodeConfig, None, environ={}, overrides=auth(tmp_path / "none" / "counter"))
+    with pytest.raises(ConfigError, match="counter_file: no directory"):
+        load(NodeConfig, None, environ={}, overrides=auth(keys / "counter"))  # under a file
+
+
 def test_a_world_refuses_the_receive_queue_it_does_not_model() -> None:
     with pytest.raises(ConfigError, match=r"medium\.rx is not used by the world"):
         load(WorldConfig, None, environ={}, overrides={"medium": {"rx": {}}})
