@@ -81,7 +81,9 @@ _NODE_COUNT = _number(int, 1, 254)
 
 def _swarm_name(text: str) -> str:
     """An argparse ``type`` for ``--swarm``: the config's pattern (a zenoh key chunk)."""
-    if not re.fullmatch(r"[A-Za-z0-9_-]+", text):
+    from swarmd.config import SWARM_NAME
+
+    if not re.fullmatch(SWARM_NAME, text):
         raise argparse.ArgumentTypeError(f"letters, digits, '_' and '-' only, got {text!r}")
     return text
 

@@ -20,7 +20,7 @@ import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, Final, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, FilePath, ValidationError, model_validator
 
@@ -38,6 +38,9 @@ from swarmd.sim.scenario import (
     format_validation_error,
     read_toml,
 )
+
+#: A swarm's name: one zenoh key chunk (``swarmd/<swarm>/...``).
+SWARM_NAME: Final = "[A-Za-z0-9_-]+"
 
 
 class _Strict(BaseModel):
@@ -158,7 +161,7 @@ class EstimationSection(_Strict):
 class NodeConfig(_Strict):
     """One ``swarmd run`` process: a robot's radio, ranging and state publishing."""
 
-    swarm: str = Field("demo", pattern=r"^[A-Za-z0-9_-]+$")
+    swarm: str = Field("demo", pattern=f"^{SWARM_NAME}$")
     node: NodeSection
     zenoh: ZenohSection = ZenohSection()
     ranging: RangingSection = RangingSection()
@@ -262,7 +265,7 @@ class FaultsSection(_Strict):
 class WorldConfig(_Strict):
     """The ``swarmd world`` process: the virtual radio channel and world of a swarm."""
 
-    swarm: str = Field("demo", pattern=r"^[A-Za-z0-9_-]+$")
+    swarm: str = Field("demo", pattern=f"^{SWARM_NAME}$")
     zenoh: ZenohSection = ZenohSection()
     seed: int = 1
     #: Nodes the mobility model places (addresses 1..nodes); others get a random spot.
@@ -334,7 +337,7 @@ class ViewerConfig(BaseModel):
 
     model_config = ConfigDict(extra="ignore")
 
-    swarm: str = Field("demo", pattern=r"^[A-Za-z0-9_-]+$")
+    swarm: str = Field("demo", pattern=f"^{SWARM_NAME}$")
     zenoh: ZenohSection = ZenohSection()
 
     def client_settings(self) -> dict[str, Any]:
