@@ -503,6 +503,7 @@ class SerialBackend:
                 fatal=True,
             )
         self.module = ack
+        self._radio_ok = True  # configured: ready until a heartbeat says otherwise
         if ack.capabilities & sp.CAP_TIME:  # so that radio_time() is known once UP
             frame = await self._request(link, sp.TimeReq(), sp.MsgType.TIME, 0, 1)
             if (
@@ -617,7 +618,9 @@ class SerialBackend:
 
     def _on_rx(self, msg: sp.Rx, arrival: float) -> None:
         health = self.health
-        if health.state is not BackendState.UP:
+        # A configured module receives from its CONFIG_ACK on, a moment before the host,
+        # asking for its clock still, reports UP: those frames are as good as any.
+        if health.state is not BackendState.UP and (self.module is None or not self._radio_ok):
             health.drop("rx-while-down")
             return
         health.rx_frames += 1

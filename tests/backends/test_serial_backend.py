@@ -404,6 +404,22 @@ async def test_each_hello_starts_afresh_with_its_own_nonce_and_seq_0() -> None:
     assert len({f.msg.nonce for f in hellos if isinstance(f.msg, sp.Hello)}) == 3
 
 
+def test_frames_received_between_config_ack_and_up_are_kept() -> None:
+    """The module receives from its CONFIG_ACK on; the host reports UP after one more request."""
+    backend = SerialBackend({"port": "/dev/null", **FAST}, swarm="t", address=3)
+    rx = sp.Rx(rx_ts=123, frame=b"early")
+    backend._on_rx(rx, 1.0)  # no session: nothing configured
+    assert backend.health.dropped == {"rx-while-down": 1} and backend.events.empty()
+    backend.module = sp.HelloAck(1, sp.HelloStatus.OK, sp.CAP_TIME, 1012, 0xDECA0302, 0x100)
+    backend._radio_ok = True  # as after CONFIG_ACK
+    assert backend.health.state is BackendState.CONNECTING
+    backend._on_rx(rx, 1.0)
+    assert backend.events.get_nowait() == RxFrame(b"early", 123, LinkQuality(None, None), 1.0)
+    backend._radio_ok = False  # the module then reports its radio not ready
+    backend._on_rx(rx, 1.0)
+    assert backend.health.dropped == {"rx-while-down": 2} and backend.health.rx_frames == 1
+
+
 async def test_a_second_backend_cannot_take_a_port_in_use(tmp_path: Path) -> None:
     async with rig(tmp_path) as r:
         other = SerialBackend({"port": str(r.emulator.link), **FAST}, swarm="t", address=4)
