@@ -327,7 +327,7 @@ def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
         overrides["nodes"] = args.nodes
     config = _load_config(WorldConfig, args, overrides)
     try:  # a pure constructor: it reads the trajectory file and checks the drones
-        World(config)
+        world = World(config)
     except (ValueError, OSError) as exc:
         raise InputError(f"world configuration: {exc}") from None
     if args.check:
@@ -335,7 +335,7 @@ def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
         out.write(f"swarmd world: configuration ok (swarm {config.swarm}, {config.nodes} nodes)\n")
         return EXIT_OK
     _enter_realtime(args)
-    return _serve(run_world(config))
+    return _serve(run_world(config, world=world))
 
 
 def cmd_router(args: argparse.Namespace, out: TextIO) -> int:

@@ -80,7 +80,7 @@ from swarmd.mac.auth import AuthError, Keyring, Verifier, seal
 from swarmd.mac.dstwr import TS_MASK
 from swarmd.mac.events import DistanceMeasured
 from swarmd.mac.message import SenderState
-from swarmd.mac.ranging import TDMA_HEARS_DROPPED, Selection, SwarmRanging
+from swarmd.mac.ranging import Selection, SwarmRanging, tdma_hears
 from swarmd.mac.schedule import PeriodKind
 from swarmd.mac.tdma import slots_of
 from swarmd.node_estimation import NodeEstimation
@@ -514,8 +514,7 @@ class Node:
                 return
             dropped = self.core.receive(msg, event.rx_ts, now)
             self._drain_core(now, rx_arrival=arrival)  # its distances before its state
-            heard = dropped is None or dropped in TDMA_HEARS_DROPPED
-            if self.tdma is not None and msg.tdma is not None and heard:
+            if self.tdma is not None and msg.tdma is not None and tdma_hears(dropped):
                 self.tdma.receive(event.rx_ts, msg.src, msg.tdma)
             if self.estimation is not None and dropped is None:
                 self.estimation.message(msg, now)

@@ -862,17 +862,21 @@ def _undeclare_and_close(session: Any, entities: list[Any]) -> None:
         session.close()
 
 
-async def run_world(config: WorldConfig, *, stop: asyncio.Event | None = None) -> int:
+async def run_world(
+    config: WorldConfig, *, stop: asyncio.Event | None = None, world: World | None = None
+) -> int:
     """Serve a world until ``stop`` is set (or SIGINT/SIGTERM without one); the exit code.
 
     0 after a clean shutdown; 1 if the world could not start (no session); 2 if the
     configuration cannot be built (e.g. a missing trajectory file). Errors are logged.
+    ``world``: the world of ``config``, if the caller has built it already.
     """
-    try:
-        world = World(config)
-    except (ValueError, OSError) as exc:
-        log.error("world configuration: %s", exc)
-        return 2
+    if world is None:
+        try:
+            world = World(config)
+        except (ValueError, OSError) as exc:
+            log.error("world configuration: %s", exc)
+            return 2
     loop = asyncio.get_running_loop()
     signals: list[signal.Signals] = []
     if stop is None:

@@ -447,22 +447,20 @@ class SerialBackend:
                 transport.abort()
 
     async def _request(
-        self, link: _Link, msg: sp.Message, reply: sp.MsgType, nonce: int, attempts: int
+        self, link: _Link, msg: sp.Message, reply: sp.MsgType, nonce: int = 0
     ) -> sp.Frame | None:
-        """Send ``msg`` until its ``reply`` comes (None after ``attempts`` timeouts)."""
-        loop = asyncio.get_running_loop()
-        for _ in range(attempts):
-            fut: asyncio.Future[sp.Frame] = loop.create_future()
-            self._waiting = (reply, nonce, fut)
-            link.send(msg)
-            waiters: set[asyncio.Future[Any]] = {fut, link.lost}
-            await asyncio.wait(waiters, timeout=self.options.handshake_timeout_s,
-                               return_when=asyncio.FIRST_COMPLETED)  # fmt: skip
-            self._waiting = None
-            if fut.done():
-                return fut.result()
-            if link.lost.done():
-                raise _SessionEnd(link.lost.result())
+        """Send ``msg`` and wait for its ``reply`` (None after one handshake timeout)."""
+        fut: asyncio.Future[sp.Frame] = asyncio.get_running_loop().create_future()
+        self._waiting = (reply, nonce, fut)
+        link.send(msg)
+        waiters: set[asyncio.Future[Any]] = {fut, link.lost}
+        await asyncio.wait(waiters, timeout=self.options.handshake_timeout_s,
+                           return_when=asyncio.FIRST_COMPLETED)  # fmt: skip
+        self._waiting = None
+        if fut.done():
+            return fut.result()
+        if link.lost.done():
+            raise _SessionEnd(link.lost.result())
         return None
 
     async def _handshake(self, link: _Link) -> None:
@@ -474,7 +472,7 @@ class SerialBackend:
             self._nonce = nonce = (self._nonce + 1) & _U32
             link.tx_seq = 0
             hello = sp.Hello(nonce, max(1, round(opts.heartbeat_interval_s * 1000)))
-            frame = await self._request(link, hello, sp.MsgType.HELLO_ACK, nonce, 1)
+            frame = await self._request(link, hello, sp.MsgType.HELLO_ACK, nonce)
             if frame is not None:
                 break
         if frame is None:
@@ -487,7 +485,7 @@ class SerialBackend:
                 f"speaks v{sp.VERSION} (update the module's firmware or swarmd)",
                 fatal=True,
             )
-        frame = await self._request(link, self.config_message, sp.MsgType.CONFIG_ACK, 0, 1)
+        frame = await self._request(link, self.config_message, sp.MsgType.CONFIG_ACK)
         if frame is None:
             raise _SessionEnd("no answer to CONFIG")
         cack = frame.msg
@@ -505,7 +503,7 @@ class SerialBackend:
         self.module = ack
         self._radio_ok = True  # configured: ready until a heartbeat says otherwise
         if ack.capabilities & sp.CAP_TIME:  # so that radio_time() is known once UP
-            frame = await self._request(link, sp.TimeReq(), sp.MsgType.TIME, 0, 1)
+            frame = await self._request(link, sp.TimeReq(), sp.MsgType.TIME)
             if (
                 frame is not None
                 and isinstance(frame.msg, sp.Time)

@@ -52,10 +52,16 @@ from swarmd.mac.srv2 import Mode, NeighborTable, RangingTable, TableOptions
 #: which begins again at 1. A restart within the first 64 frames goes unseen until the
 #: old table expires.
 REORDER_WINDOW: Final = 64
-#: Drop reasons after which a message's TDMA block is still delivered: a neighbour
-#: without a ranging table takes slots all the same, and its schedule must be heard.
-#: After any other drop the message goes no further (no TDMA, no estimation).
-TDMA_HEARS_DROPPED: Final = frozenset({"table-full"})
+
+
+def tdma_hears(dropped: str | None) -> bool:
+    """Whether a message :meth:`SwarmRanging.receive` returned ``dropped`` for goes to TDMA.
+
+    A processed one does, and one dropped for want of a table: a neighbour without a
+    ranging table takes slots all the same, and its schedule must be heard. After any
+    other drop the message goes no further (no TDMA, no estimation).
+    """
+    return dropped is None or dropped == "table-full"
 
 
 class ProtocolName(StrEnum):

@@ -50,7 +50,7 @@ from swarmd.mac import wire
 from swarmd.mac.dstwr import SPEED_OF_LIGHT, TICK_S, TS_MASK
 from swarmd.mac.events import DistanceMeasured, RangingKind
 from swarmd.mac.message import Extension, RangingMessage, SenderState
-from swarmd.mac.ranging import TDMA_HEARS_DROPPED, ProtocolName, SwarmRanging
+from swarmd.mac.ranging import ProtocolName, SwarmRanging, tdma_hears
 from swarmd.mac.schedule import PeriodKind, PeriodModel
 from swarmd.mac.tdma import TdmaBlock, TdmaConfig, TdmaNode, decode_block
 from swarmd.mac.tdma import Transmission as SlotTx
@@ -254,8 +254,7 @@ class Simulation:
         while pending and pending[0][0] <= until:
             done, msg, rx_ts, slotted = pending.popleft()
             dropped = core.receive(msg, rx_ts, done)
-            scheduled = dropped is None or dropped in TDMA_HEARS_DROPPED
-            if slotted is not None and node.tdma is not None and scheduled:
+            if slotted is not None and node.tdma is not None and tdma_hears(dropped):
                 node.tdma.receive(slotted[1], msg.src, slotted[0])
             heard[msg.src].received += 1  # the pair exists: _end_tx counted the frame as sent
             if app is not None and dropped is None:

@@ -81,7 +81,7 @@ def greedy_packing(
     # Every node's own slot counts from the start, so that a cap leaves room for it.
     held = np.array([1 if 1 <= node <= n_slots else 0 for node in ids], dtype=np.int64)
     taken: list[list[int]] = [[] for _ in ids]
-    weights = conflict.astype(np.int32)
+    weights = conflict.astype(np.int32) if rule.order == "dynamic" else conflict
     for slot in range(1, n_slots + 1):
         blocked = np.zeros(count, dtype=bool)
         owner = index.get(slot)
