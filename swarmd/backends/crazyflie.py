@@ -40,7 +40,9 @@ the loop ever waits on the radio.
 Link loss. cflib reports a lost radio link ("Too many packets lost") or a socket
 error; a Crazyflie that just stops answering (the udp driver has no
 acknowledgements) is caught by a silence timeout (``link_timeout_s``, on any
-packet: app heartbeats, log data, cflib's latency pings). Either way the backend
+packet: app heartbeats, log data, cflib's latency pings). In frames mode the app's
+session can end while the link stays up (the app restarted): its HEARTBEATs stop
+(``link_timeout_s`` again) and it refuses TX "not ready". Either way the backend
 goes DOWN (outstanding transmissions fail "backend-down"), closes the link,
 and reconnects with exponential backoff; connection set-up that does not finish
 within ``connect_timeout_s`` counts as a failed attempt.
@@ -86,6 +88,7 @@ from swarmd.backends.crtp_frames import (
     NEIGHBOR_FIELDS,
     NEIGHBORS_PER_BLOCK,
     ODOMETRY_VARIABLES,
+    ErrorCode,
     ErrorMsg,
     Fragmenter,
     Heartbeat,
@@ -150,7 +153,8 @@ class CrazyflieConfig(BaseModel):
     onboard_state_period_ms: int = Field(50, ge=10, le=2540)
     #: Frames mode: host heartbeat period, s.
     heartbeat_s: float = Field(0.25, gt=0)
-    #: No packet at all from the Crazyflie for this long means the link is lost, s.
+    #: No packet at all from the Crazyflie for this long means the link is lost; in frames
+    #: mode, no app HEARTBEAT for this long means the app's session is, s.
     link_timeout_s: float = Field(1.0, gt=0)
     #: A connection (TOC download, log blocks, app HELLO) must be up within this, s.
     connect_timeout_s: float = Field(10.0, gt=0)
@@ -457,6 +461,10 @@ class CrazyflieBackend:
         self._distances = OnboardDistances(self.config.onboard_peers, self.config.onboard_variable)
         self._states = NeighborStates(self.config.onboard_peers, self.config.onboard_state_variable)
         self._heartbeat_seq = 0
+        #: Frames mode: monotonic time of the app's last HEARTBEAT or HELLO_REPLY, and why
+        #: the app's session ended while the link stayed up (ERROR not-ready), if it did.
+        self._app_alive = 0.0
+        self._session_lost: str | None = None
         self._toc_cache = _MemoryTocCache()
         self._closed = False
 
@@ -651,6 +659,14 @@ class CrazyflieBackend:
             silent = now - link.last_rx
             if silent > cfg.link_timeout_s:
                 return f"no packet from the Crazyflie for {silent:.1f} s"
+            if cfg.mode == "frames":
+                # The link can outlive the app's session (the app restarted): its
+                # HEARTBEATs stop and it refuses TX "not ready". A new HELLO is needed.
+                if self._session_lost is not None:
+                    return self._session_lost
+                quiet = now - self._app_alive
+                if quiet > cfg.link_timeout_s:
+                    return f"the Crazyflie app sent no heartbeat for {quiet:.1f} s (session lost)"
             if cfg.mode == "frames" and now >= next_heartbeat:
                 self._heartbeat_seq = (self._heartbeat_seq + 1) & 0xFFFF
                 link.send(self._fragmenter.fragment(encode_message(HostHeartbeat(
@@ -668,6 +684,8 @@ class CrazyflieBackend:
         if self._was_up and health.state is not BackendState.UP:
             health.reconnects += 1  # (DOWN before the first connection is no reconnection)
         self._was_up = True
+        self._app_alive = time.monotonic()
+        self._session_lost = None
         health.state = BackendState.UP
         health.detail = ""
         self._emit(StateChanged(BackendState.UP, f"connected to {self.config.uri}"))
@@ -725,6 +743,7 @@ class CrazyflieBackend:
                 self._clock = (msg.tx_ts, arrival)
                 self._emit(TxDone(msg.handle, msg.tx_ts, "ok"))
         elif isinstance(msg, Heartbeat):
+            self._app_alive = time.monotonic()
             self._clock = (msg.radio_ts, arrival)
             self.app_counters = {
                 "rx_overflows": msg.rx_overflows,
@@ -737,6 +756,8 @@ class CrazyflieBackend:
                 self._hello.set_result(msg)
         elif isinstance(msg, ErrorMsg):
             health.drop(f"app-error:{msg.code.name.lower()}")
+            if msg.code is ErrorCode.NOT_READY and health.state is BackendState.UP:
+                self._session_lost = "the Crazyflie app refused a TX: not ready (session lost)"
         else:
             health.drop("unexpected-message")  # a host-to-Crazyflie type
 

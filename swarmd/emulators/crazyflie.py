@@ -279,6 +279,12 @@ class FakeCrazyflie:
     def silent(self) -> bool:
         return time.monotonic() < self._silent_until
 
+    def end_session(self) -> None:
+        """The app restarts while the CRTP link stays up: its session ends, its HEARTBEATs
+        stop and it refuses TX "not ready" until the host says HELLO again."""
+        self._session = False
+        self._count("sessions-ended")
+
     @property
     def session(self) -> bool:
         """A host has said HELLO (frames mode) since the fake started or the link was lost."""

@@ -242,6 +242,40 @@ async def test_silent_crazyflie_is_link_loss_then_reconnect() -> None:
         assert done.handle == handle and done.status == "ok"
 
 
+async def test_app_session_lost_under_a_live_link_is_noticed_and_reopened() -> None:
+    # The app restarted, the CRTP link did not: log data and pings keep coming, the app's
+    # HEARTBEATs stop. The backend must say HELLO again, not stay UP with every TX lost.
+    async with linked() as (fake, backend):
+        fake.end_session()
+        t0 = time.monotonic()
+        down = await next_event(backend.events, StateChanged)
+        assert down.state is BackendState.DOWN and "session lost" in down.detail, down
+        assert "heartbeat" in down.detail
+        assert time.monotonic() - t0 < 2.0  # link_timeout_s is 0.6 s
+        up = await next_event(backend.events, StateChanged, timeout=10.0)
+        assert up.state is BackendState.UP and fake.session
+        assert backend.health.reconnects == 1
+        handle = backend.transmit(b"after")
+        done = await next_event(backend.events, TxDone)
+        assert done.handle == handle and done.status == "ok"
+
+
+async def test_not_ready_refusal_reopens_the_session_at_once() -> None:
+    # A long link timeout: only the app's "not ready" can make the backend notice in time.
+    async with linked(link_timeout_s=30.0) as (fake, backend):
+        fake.end_session()
+        handle = backend.transmit(b"refused")
+        down = await next_event(backend.events, StateChanged, timeout=3.0)
+        assert down.state is BackendState.DOWN and "not ready" in down.detail, down
+        assert await next_event(backend.events, TxDone) == TxDone(handle, None, "backend-down")
+        assert backend.health.dropped.get("app-error:not_ready") == 1
+        up = await next_event(backend.events, StateChanged, timeout=10.0)
+        assert up.state is BackendState.UP and fake.session
+        handle = backend.transmit(b"after")
+        done = await next_event(backend.events, TxDone)
+        assert done.handle == handle and done.status == "ok"
+
+
 async def test_crazyflie_that_goes_away_and_comes_back() -> None:
     async with linked() as (fake, backend):
         port = fake.port
