@@ -165,6 +165,11 @@ class BackendHealthPayload(BaseModel):
     dropped: dict[str, int] = _f("unusable input from the radio or medium, by reason")
     reconnects: int = _f("times the radio came back after being down")
     detail: str = _f("human-readable state detail")
+    device: dict[str, int] = _f(
+        "counters the device reports of its own side (serial module, Crazyflie app), as of "
+        "its last report: losses there that the host cannot see; empty for the zenoh medium",
+        default_factory=dict,
+    )
 
 
 class HealthPayload(_NodePayload):

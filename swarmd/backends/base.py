@@ -166,6 +166,9 @@ class BackendHealth:
     dropped: dict[str, int] = field(default_factory=dict)
     reconnects: int = 0
     detail: str = ""
+    #: Counters the device itself reports (the serial module, the Crazyflie app), as of
+    #: its last report: what was lost on its side of the link, which ``dropped`` cannot see.
+    device: dict[str, int] = field(default_factory=dict)
 
     def drop(self, reason: str, count: int = 1) -> None:
         self.dropped[reason] = self.dropped.get(reason, 0) + count
@@ -180,6 +183,7 @@ class BackendHealth:
             "dropped": dict(self.dropped),
             "reconnects": self.reconnects,
             "detail": self.detail,
+            "device": dict(self.device),
         }
 
 

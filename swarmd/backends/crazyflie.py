@@ -441,8 +441,6 @@ class CrazyflieBackend:
         #: Odometry, onboard distances and neighbour states, in order (bounded like ``events``).
         self.sensor_events: asyncio.Queue[SensorEvent] = asyncio.Queue()
         self.health = BackendHealth()
-        #: App heartbeat counters as the Crazyflie last reported them.
-        self.app_counters: dict[str, int] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._supervisor: asyncio.Task[None] | None = None
         self._link: _Link | None = None
@@ -745,7 +743,8 @@ class CrazyflieBackend:
         elif isinstance(msg, Heartbeat):
             self._app_alive = time.monotonic()
             self._clock = (msg.radio_ts, arrival)
-            self.app_counters = {
+            # The app's own losses since boot (docs/crazyflie-protocol.md, HEARTBEAT).
+            health.device = {
                 "rx_overflows": msg.rx_overflows,
                 "reassembly_dropped": msg.reassembly_dropped,
                 "uwb_rx_dropped": msg.uwb_rx_dropped,

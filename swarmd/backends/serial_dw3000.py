@@ -264,8 +264,6 @@ class SerialBackend:
         self.module: sp.HelloAck | None = None
         #: The module's last HEARTBEAT (its link and radio counters).
         self.module_heartbeat: sp.Heartbeat | None = None
-        #: ERROR messages from the module, by code name.
-        self.module_errors: dict[str, int] = {}
         self._txq: asyncio.Queue[tuple[int, bytes, int | None]] = asyncio.Queue(opts.tx_queue)
         #: Outstanding handles -> monotonic deadline for their TX_DONE.
         self._pending: dict[int, float] = {}
@@ -501,6 +499,7 @@ class SerialBackend:
                 fatal=True,
             )
         self.module = ack
+        self.health.device = {}  # the module counts from HELLO: a new session, new counts
         self._radio_ok = True  # configured: ready until a heartbeat says otherwise
         if ack.capabilities & sp.CAP_TIME:  # so that radio_time() is known once UP
             frame = await self._request(link, sp.TimeReq(), sp.MsgType.TIME)
@@ -638,6 +637,13 @@ class SerialBackend:
     def _on_heartbeat(self, link: _Link, msg: sp.Heartbeat) -> None:
         self._last_heartbeat = asyncio.get_running_loop().time()
         self.module_heartbeat = msg
+        # The module's counters since HELLO, beside the ERRORs it sent this session.
+        errors = {k: v for k, v in self.health.device.items() if k.startswith("error:")}
+        self.health.device = {
+            "link_sent": msg.link_sent, "link_received": msg.link_received,
+            "link_errors": msg.link_errors, "radio_tx": msg.radio_tx, "radio_rx": msg.radio_rx,
+            "radio_rx_errors": msg.radio_rx_errors, "rx_overruns": msg.rx_overruns, **errors,
+        }  # fmt: skip
         if msg.flags & sp.HB_TIME_VALID:
             self._clock = (msg.sys_time, time.monotonic())
         if self.module is None:
@@ -659,7 +665,9 @@ class SerialBackend:
 
     def _on_error(self, msg: sp.Error) -> None:
         name = msg.code_name
-        count = self.module_errors[name] = self.module_errors.get(name, 0) + 1
+        device = self.health.device
+        key = f"error:{name}"
+        count = device[key] = device.get(key, 0) + 1
         if count == 1:
             log.warning("serial %s: module error %s: %s", self.options.port, name, msg.text)
 

@@ -16,7 +16,7 @@ radio's clock, and answers bad frames with ERROR. What it cannot emulate: the
 radio settings of CONFIG are checked but the virtual medium has its own PHY
 model (``swarmd world``'s configuration).
 
-Faults for tests (:class:`Faults`): corrupt outgoing bytes, insert garbage, cut
+Faults for tests (:class:`Faults`): corrupt outgoing or incoming bytes, insert garbage, cut
 frames short, pretend another protocol version, go silent (``mute``), and
 disappear and come back (:meth:`Dw3000Emulator.unplug` / :meth:`replug`).
 """
@@ -80,6 +80,9 @@ class Faults:
 
     #: Probability that each byte the module sends is replaced by a random one.
     corrupt: float = 0.0
+    #: Probability that each byte the module receives is replaced by a random one (it
+    #: answers the damaged frames with ERROR bad-frame and counts them in its heartbeat).
+    corrupt_in: float = 0.0
     #: Probability that random bytes (1..32, no delimiter) go out before a frame.
     garbage: float = 0.0
     #: Probability that a frame is cut short (its tail, with the closing delimiter, is lost).
@@ -194,6 +197,8 @@ class Dw3000Emulator:
         self._config: sp.Config | None = None
         self._heartbeat_s = 0.5
         self._last_host = 0.0
+        #: An RX was lost to a full line since the last ERROR rx-overrun went out.
+        self._overrun_unreported = False
         self._started = time.monotonic()
         self._heartbeat_task: asyncio.Task[None] | None = None
         self._pump_task: asyncio.Task[None] | None = None
@@ -289,6 +294,9 @@ class Dw3000Emulator:
             return
         if not data or self.faults.mute:
             return
+        if self.faults.corrupt_in:
+            rng, p = self.rng, self.faults.corrupt_in
+            data = bytes(rng.randrange(256) if rng.random() < p else b for b in data)
         for frame in self._decoder.feed(data):
             self.counters.link_received += 1
             self._last_host = time.monotonic()
@@ -299,13 +307,13 @@ class Dw3000Emulator:
         if self._active:
             self._send(sp.Error(sp.ErrorCode.BAD_FRAME, text=reason))
 
-    def _send(self, msg: sp.Message) -> None:
-        """Encode and write one frame (faults applied); a full pty drops it (counted)."""
+    def _send(self, msg: sp.Message) -> bool:
+        """Encode and write one frame (faults applied); whether it all went out (a full pty
+        cuts it: the host sees a damaged frame and a sequence gap)."""
         if self._master < 0 or self.faults.mute:
-            return
+            return False
         data = sp.encode(msg, self._seq, version=self.version)
         self._seq = (self._seq + 1) & 0xFFFF
-        self.counters.link_sent += 1
         faults, rng = self.faults, self.rng
         damaged = self.damaged
         after_cut, self._open_piece = self._open_piece, False
@@ -330,7 +338,19 @@ class Dw3000Emulator:
         except (BlockingIOError, OSError):
             written = 0
         if written < len(data):
-            self.counters.rx_overruns += 1
+            return False
+        self.counters.link_sent += 1
+        return True
+
+    def _forward_rx(self, event: RxFrame) -> None:
+        """An RX to the host, or, when the line is full, one more overrun (docs/serial-protocol.md
+        §3.7: counted, and one ERROR rx-overrun with the next heartbeat)."""
+        q = event.quality
+        if self._send(sp.Rx(event.rx_ts, event.data, q.rx_power_dbm, q.fp_power_dbm)):
+            self.counters.radio_rx += 1
+            return
+        self.counters.rx_overruns += 1
+        self._overrun_unreported = True  # reported with the next heartbeat
 
     # ---------------------------------------------------------------- messages
 
@@ -453,9 +473,7 @@ class Dw3000Emulator:
                 if len(event.data) > MAX_FRAME:
                     self.counters.radio_rx_errors += 1
                     continue
-                self.counters.radio_rx += 1
-                q = event.quality
-                self._send(sp.Rx(event.rx_ts, event.data, q.rx_power_dbm, q.fp_power_dbm))
+                self._forward_rx(event)
 
     async def _heartbeats(self) -> None:
         """HEARTBEAT every interval the host asked for; a silent host ends the session."""
@@ -474,6 +492,10 @@ class Dw3000Emulator:
             )
             if radio is None or radio.health.state is BackendState.UP:
                 flags |= sp.HB_RADIO_OK
+            if self._overrun_unreported and self._send(
+                sp.Error(sp.ErrorCode.RX_OVERRUN, text="received frames lost: link full")
+            ):
+                self._overrun_unreported = False
             c = self.counters
             self._send(sp.Heartbeat(
                 flags, round((now - self._started) * 1000), sys_time or 0, c.link_sent + 1,

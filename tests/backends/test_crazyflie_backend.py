@@ -117,6 +117,11 @@ async def test_transmit_and_receive_through_the_app_channel() -> None:
         rx = await next_event(backend.events, RxFrame)
         assert rx == RxFrame(b"\x01" * 90, 123_456_789, LinkQuality(-81.5, -84.25))
         assert backend.health.tx_done == 1 and backend.health.rx_frames == 1
+        # The app's own loss counters (its HEARTBEAT) are in health too.
+        await wait_for(lambda: bool(backend.health.device), 2.0, "an app heartbeat")
+        assert backend.health.to_json()["device"] == {
+            "rx_overflows": 0, "reassembly_dropped": 0, "uwb_rx_dropped": 0,
+        }  # fmt: skip
 
 
 async def test_odometry_from_the_log_block() -> None:

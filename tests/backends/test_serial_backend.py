@@ -477,6 +477,38 @@ async def test_garbage_on_the_line_costs_one_error_per_burst_and_no_frame(tmp_pa
         assert r.states() == [BackendState.UP]
 
 
+async def test_what_the_module_loses_on_its_side_reaches_health(tmp_path: Path) -> None:
+    # Host-to-module bytes damaged: the host cannot see those losses; the module's ERRORs
+    # and heartbeat counters are how they reach the node's health.
+    async with rig(tmp_path, options={"tx_timeout_s": 0.2}) as r:
+        r.emulator.faults.corrupt_in = 0.01
+        await exchange(r, 30)
+        r.emulator.faults.corrupt_in = 0.0
+        await asyncio.sleep(0.3)  # a heartbeat after the last damaged frame
+        device = r.backend.health.to_json()["device"]
+        assert device["link_errors"] == r.emulator.counters.link_errors > 0
+        assert device["error:bad-frame"] >= 1
+        assert 0 < device["link_received"] <= r.emulator.counters.link_received  # still counting
+        assert device["radio_tx"] == r.emulator.counters.radio_tx
+
+
+async def test_an_rx_burst_the_line_cannot_carry_is_counted_as_overruns(tmp_path: Path) -> None:
+    async with rig(tmp_path) as r:
+        burst = 400
+        for i in range(burst):  # all at once: far more than the pty buffers
+            r.radio.inject(i.to_bytes(2, "little") * 60)
+        await asyncio.sleep(1.2)  # the line drains; heartbeats follow
+        r.pump()
+        c = r.emulator.counters
+        assert c.rx_overruns > 0 and c.radio_rx + c.rx_overruns == burst
+        device = r.backend.health.device
+        assert device["rx_overruns"] == c.rx_overruns and device["radio_rx"] == c.radio_rx
+        assert 1 <= device.get("error:rx-overrun", 0) <= 3  # at most one per heartbeat
+        got = sum(1 for e in r.events if isinstance(e, RxFrame))
+        assert got <= c.radio_rx  # what did go out, less frames cut on a full line
+        assert r.states() == [BackendState.UP]
+
+
 async def test_truncated_frames_are_counted_and_the_stream_resyncs(tmp_path: Path) -> None:
     async with rig(tmp_path, options={"tx_timeout_s": 0.2}) as r:
         # From now on (a frame cut before a new HELLO_ACK restarts the numbering leaves no gap).
