@@ -187,6 +187,57 @@ class BackendHealth:
         }
 
 
+class PendingTx:
+    """Transmissions handed to a device and not confirmed yet: handle -> monotonic deadline.
+
+    A confirmation after its handle timed out is told apart from one for a handle never
+    handed over (or from an earlier session): :meth:`settle` names which, so that the
+    drop counters say what happened.
+    """
+
+    #: Timed-out handles remembered, for late confirmations.
+    REMEMBER = 256
+
+    def __init__(self) -> None:
+        self._deadlines: dict[int, float] = {}
+        self._timed_out: dict[int, None] = {}  # insertion-ordered set
+
+    def __len__(self) -> int:
+        return len(self._deadlines)
+
+    def add(self, handle: int, deadline: float) -> None:
+        self._deadlines[handle] = deadline
+
+    def next_deadline(self) -> float | None:
+        return min(self._deadlines.values(), default=None)
+
+    def expire(self, now: float) -> list[int]:
+        """The handles whose deadline has passed, forgotten (but remembered as timed out)."""
+        expired = [h for h, deadline in self._deadlines.items() if deadline <= now]
+        for handle in expired:
+            del self._deadlines[handle]
+            self._timed_out[handle] = None
+        while len(self._timed_out) > self.REMEMBER:
+            del self._timed_out[next(iter(self._timed_out))]
+        return expired
+
+    def settle(self, handle: int) -> str | None:
+        """A confirmation for ``handle``: None if it was pending (now settled), else the drop
+        reason: ``tx-done-late`` (it had timed out) or ``unknown-handle``."""
+        if self._deadlines.pop(handle, None) is not None:
+            return None
+        if self._timed_out.pop(handle, 0) is None:
+            return "tx-done-late"
+        return "unknown-handle"
+
+    def clear(self) -> list[int]:
+        """Every pending handle, forgotten (the device went away: they fail at once)."""
+        handles = list(self._deadlines)
+        self._deadlines.clear()
+        self._timed_out.clear()
+        return handles
+
+
 def emit_event(
     events: asyncio.Queue[BackendEvent], event: BackendEvent, limit: int, health: BackendHealth
 ) -> None:

@@ -74,6 +74,7 @@ from swarmd.backends.base import (
     BackendState,
     LinkQuality,
     Odometry,
+    PendingTx,
     RxFrame,
     SensorEvent,
     StateChanged,
@@ -450,7 +451,7 @@ class CrazyflieBackend:
         self._max_frame = MAX_TX_FRAME
         self._next_handle = 1
         #: Outstanding handles -> monotonic deadline for their TX_DONE.
-        self._pending: dict[int, float] = {}
+        self._pending = PendingTx()
         #: Whether the link has been UP before (only then is UP again a reconnection).
         self._was_up = False
         #: (radio clock, monotonic time it was read) of the freshest stamp.
@@ -494,8 +495,7 @@ class CrazyflieBackend:
             await asyncio.to_thread(link.close)
         self.health.state = BackendState.DOWN
         self.health.detail = "closed"
-        pending, self._pending = self._pending, {}
-        for handle in pending:
+        for handle in self._pending.clear():
             self._fail(handle, "backend-down")
 
     # ---------------------------------------------------------------- radio
@@ -522,7 +522,7 @@ class CrazyflieBackend:
             if not link.send(self._fragmenter.fragment(message)):
                 self._fail(handle, "busy")
             else:
-                self._pending[handle] = time.monotonic() + self.config.tx_timeout_s
+                self._pending.add(handle, time.monotonic() + self.config.tx_timeout_s)
         return handle
 
     def radio_time(self) -> int | None:
@@ -672,9 +672,7 @@ class CrazyflieBackend:
                 next_heartbeat = now + cfg.heartbeat_s
             self._reassembler.expire(now)
             self._sync_drops()
-            expired = [h for h, deadline in self._pending.items() if deadline <= now]
-            for handle in expired:
-                del self._pending[handle]
+            for handle in self._pending.expire(now):
                 self._fail(handle, "timeout")
 
     def _up(self) -> None:
@@ -695,8 +693,7 @@ class CrazyflieBackend:
         health.detail = reason
         if was is not BackendState.DOWN:
             self._emit(StateChanged(BackendState.DOWN, reason))
-        pending, self._pending = self._pending, {}
-        for handle in pending:
+        for handle in self._pending.clear():
             self._fail(handle, "backend-down")
         self._reassembler = self._new_reassembler()
 
@@ -732,8 +729,8 @@ class CrazyflieBackend:
             quality = LinkQuality(msg.rx_power_dbm, msg.fp_power_dbm)
             self._emit(RxFrame(msg.frame, msg.rx_ts, quality))
         elif isinstance(msg, TxDoneMsg):
-            if self._pending.pop(msg.handle, None) is None:
-                health.drop("unknown-handle")  # timed out, or from before a reconnect
+            if (reason := self._pending.settle(msg.handle)) is not None:
+                health.drop(reason)
             elif msg.tx_ts is None:
                 self._fail(msg.handle, msg.status.label)
             else:

@@ -51,6 +51,7 @@ from swarmd.backends.base import (
     BackendHealth,
     BackendState,
     LinkQuality,
+    PendingTx,
     RxFrame,
     StateChanged,
     TxDone,
@@ -266,7 +267,7 @@ class SerialBackend:
         self.module_heartbeat: sp.Heartbeat | None = None
         self._txq: asyncio.Queue[tuple[int, bytes, int | None]] = asyncio.Queue(opts.tx_queue)
         #: Outstanding handles -> monotonic deadline for their TX_DONE.
-        self._pending: dict[int, float] = {}
+        self._pending = PendingTx()
         self._next_handle = 1
         self._nonce = 0
         self._clock: tuple[int, float] | None = None
@@ -358,8 +359,7 @@ class SerialBackend:
         self._emit(TxDone(handle, None, status))
 
     def _fail_outstanding(self) -> None:
-        pending, self._pending = self._pending, {}
-        for handle in pending:
+        for handle in self._pending.clear():
             self._fail(handle, "backend-down")
         while not self._txq.empty():
             self._fail(self._txq.get_nowait()[0], "backend-down")
@@ -537,8 +537,9 @@ class SerialBackend:
                     link.send(self._heartbeat(link))
                     next_heartbeat = max(next_heartbeat + interval, now)
                 self._expire(now)
+                tx_due = self._pending.next_deadline()
                 deadline = min(next_heartbeat, self._last_heartbeat + silence + 1e-3,
-                               min(self._pending.values(), default=now + interval))  # fmt: skip
+                               now + interval if tx_due is None else tx_due)  # fmt: skip
                 waiters: set[asyncio.Future[Any]] = {get, link.lost}
                 await asyncio.wait(waiters, timeout=max(0.0, deadline - now),
                                    return_when=asyncio.FIRST_COMPLETED)  # fmt: skip
@@ -566,12 +567,10 @@ class SerialBackend:
             if radio_now is not None:
                 ahead = max(0.0, _signed(at_ts - radio_now) / TICKS_PER_S)
         link.send(sp.Tx(handle, frame, at_ts))
-        self._pending[handle] = now + ahead + self.options.tx_timeout_s
+        self._pending.add(handle, now + ahead + self.options.tx_timeout_s)
 
     def _expire(self, now: float) -> None:
-        expired = [h for h, deadline in self._pending.items() if deadline <= now]
-        for handle in expired:
-            del self._pending[handle]
+        for handle in self._pending.expire(now):
             self._fail(handle, "timeout")
 
     def _heartbeat(self, link: _Link) -> sp.Heartbeat:
@@ -625,8 +624,8 @@ class SerialBackend:
         self._emit(RxFrame(msg.frame, msg.rx_ts, quality, arrival))
 
     def _on_tx_done(self, msg: sp.TxDoneMsg) -> None:
-        if self._pending.pop(msg.handle, None) is None:
-            self.health.drop("unknown-handle")  # timed out, or from an earlier session
+        if (reason := self._pending.settle(msg.handle)) is not None:
+            self.health.drop(reason)
             return
         if msg.tx_ts is None:
             self._fail(msg.handle, msg.status.label)
@@ -659,8 +658,7 @@ class SerialBackend:
                 self._set_state(BackendState.UP, detail, reconnected=False)
             else:
                 self._set_state(BackendState.DOWN, "the module reports its radio not ready")
-                pending, self._pending = self._pending, {}
-                for handle in pending:
+                for handle in self._pending.clear():
                     self._fail(handle, "backend-down")
 
     def _on_error(self, msg: sp.Error) -> None:

@@ -61,6 +61,7 @@ from swarmd.backends.base import (
     BackendState,
     LinkQuality,
     Odometry,
+    PendingTx,
     RxFrame,
     SensorEvent,
     StateChanged,
@@ -312,7 +313,7 @@ class ZenohMediumBackend:
         self._tap: _AirTap | None = None
         self._next_handle = 1
         #: Outstanding handles -> monotonic deadline for their TxDone.
-        self._pending: dict[int, float] = {}
+        self._pending = PendingTx()
         self._clock = _ClockEstimate()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._pub: Any = None
@@ -409,7 +410,7 @@ class ZenohMediumBackend:
             health.detail = f"put failed: {exc}"
             self._fail(handle, "backend-down")
             return handle
-        self._pending[handle] = now + ahead + self._tx_timeout_s
+        self._pending.add(handle, now + ahead + self._tx_timeout_s)
         if self._sweep is None:
             self._sweep = self._loop.call_later(_SWEEP_S, self._sweep_pending)
         return handle
@@ -447,8 +448,7 @@ class ZenohMediumBackend:
             health.state = BackendState.DOWN
             health.detail = "world gone"
             self._emit(StateChanged(BackendState.DOWN, "world gone"))
-            pending, self._pending = self._pending, {}
-            for handle in pending:
+            for handle in self._pending.clear():
                 self._fail(handle, "backend-down")
 
     def _on_air(
@@ -468,8 +468,8 @@ class ZenohMediumBackend:
                 clock.add(d.rx_ts, on_air_at)
                 quality = LinkQuality(d.rx_power_dbm, d.fp_power_dbm)
                 self._emit(RxFrame(rec.frame, d.rx_ts, quality, arrival))
-            elif self._pending.pop(rec.handle, None) is None:
-                health.drop("unknown-handle")  # timed out, or another node with our address
+            elif (reason := self._pending.settle(rec.handle)) is not None:
+                health.drop(reason)  # late, or another node with our address
             elif rec.tx_ts is None:
                 self._fail(rec.handle, rec.status)
             else:
@@ -502,9 +502,7 @@ class ZenohMediumBackend:
         if self._closed or self._loop is None:
             return
         now = time.monotonic()
-        expired = [h for h, deadline in self._pending.items() if deadline <= now]
-        for handle in expired:
-            del self._pending[handle]
+        for handle in self._pending.expire(now):
             self._fail(handle, "timeout")
         if self._pending:
             self._sweep = self._loop.call_later(_SWEEP_S, self._sweep_pending)
