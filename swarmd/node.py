@@ -77,7 +77,7 @@ from swarmd.config import NodeConfig
 from swarmd.keys import CounterStore, load_keyring
 from swarmd.mac import wire
 from swarmd.mac.auth import AuthError, Keyring, Verifier, seal
-from swarmd.mac.dstwr import TS_MASK
+from swarmd.mac.dstwr import TS_MASK, signed_delta
 from swarmd.mac.events import DistanceMeasured
 from swarmd.mac.message import SenderState
 from swarmd.mac.ranging import Selection, SwarmRanging, tdma_hears
@@ -107,11 +107,6 @@ log = logging.getLogger("swarmd.node")
 
 def _slots(mask: int) -> list[int]:
     return list(slots_of(mask))
-
-
-def _signed_ticks(delta: int) -> int:
-    """A 40-bit timestamp difference as a signed number of ticks."""
-    return ((delta + (1 << 39)) & TS_MASK) - (1 << 39)
 
 
 class LatencyHistogram:
@@ -525,7 +520,7 @@ class Node:
             seq, at_ts = pending
             if event.status == "ok" and event.tx_ts is not None:
                 if at_ts is not None:
-                    off = _signed_ticks(event.tx_ts - at_ts)
+                    off = signed_delta(event.tx_ts, at_ts)
                     if abs(off) <= _AT_TIME_TICKS:
                         self.delayed_tx_at_time += 1
                         self._tdma_soft = False

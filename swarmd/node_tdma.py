@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from typing import Final
 
-from swarmd.mac.dstwr import TS_MASK, TS_WRAP
+from swarmd.mac.dstwr import TS_MASK, TS_WRAP, signed_delta
 from swarmd.mac.tdma import TdmaConfig, TdmaNode, Transmission
 from swarmd.sim.clock import TICKS_PER_S
 
@@ -49,7 +49,7 @@ class RadioClock:
     def seconds_of(self, ticks: int) -> float:
         """Seconds of a timestamp near the last reading (an RX stamp), without moving it."""
         last = 0 if self._last is None else self._last
-        delta = ((ticks - last + _HALF_WRAP) & TS_MASK) - _HALF_WRAP
+        delta = signed_delta(ticks, last)
         return (self._base + last + delta) / TICKS_PER_S
 
     @staticmethod

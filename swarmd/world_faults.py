@@ -20,7 +20,7 @@ import json
 from dataclasses import dataclass
 from typing import Any, Final
 
-from swarmd.mac.dstwr import TS_MASK, TS_WRAP
+from swarmd.mac.dstwr import TS_MASK, TS_WRAP, signed_delta
 from swarmd.sim.clock import NodeClock
 
 __all__ = [
@@ -36,7 +36,6 @@ __all__ = [
 CLOCK_CONTROL_KEY: Final = "control/clock"
 
 _FIELDS: Final = frozenset({"node", "jump_ticks", "set_ticks"})
-_HALF_WRAP: Final = TS_WRAP >> 1
 
 
 class ClockControlError(ValueError):
@@ -115,7 +114,7 @@ def apply_clock_request(
     before = clock.ticks_at(now)
     if request.set_ticks is not None:
         new = clock.set_to(request.set_ticks, now)
-        delta = ((request.set_ticks - before + _HALF_WRAP) & TS_MASK) - _HALF_WRAP
+        delta = signed_delta(request.set_ticks, before)
     else:
         assert request.jump_ticks is not None
         new, delta = clock.shifted(request.jump_ticks), request.jump_ticks

@@ -22,7 +22,9 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any, NamedTuple, Protocol
 
+from swarmd.mac.dstwr import signed_delta
 from swarmd.mac.message import SenderState
+from swarmd.sim.clock import TICKS_PER_S
 
 
 class LinkQuality(NamedTuple):
@@ -185,6 +187,16 @@ class BackendHealth:
             "detail": self.detail,
             "device": dict(self.device),
         }
+
+
+def tx_lead_s(at_ts: int | None, radio_now: int | None, unknown_s: float = 0.0) -> float:
+    """How far ahead of the radio's clock ``radio_now`` a delayed TX at ``at_ts`` is due, s
+    (0 for an immediate one or one already due; ``unknown_s`` without a clock reading)."""
+    if at_ts is None:
+        return 0.0
+    if radio_now is None:
+        return unknown_s
+    return max(0.0, signed_delta(at_ts, radio_now) / TICKS_PER_S)
 
 
 class PendingTx:

@@ -80,6 +80,7 @@ from swarmd.backends.base import (
     StateChanged,
     TxDone,
     emit_event,
+    tx_lead_s,
 )
 from swarmd.backends.crtp_frames import (
     APP_PROTOCOL_VERSION,
@@ -522,7 +523,8 @@ class CrazyflieBackend:
             if not link.send(self._fragmenter.fragment(message)):
                 self._fail(handle, "busy")
             else:
-                self._pending.add(handle, time.monotonic() + self.config.tx_timeout_s)
+                ahead = tx_lead_s(at_ts, self.radio_time())
+                self._pending.add(handle, time.monotonic() + ahead + self.config.tx_timeout_s)
         return handle
 
     def radio_time(self) -> int | None:

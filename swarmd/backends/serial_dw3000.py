@@ -56,6 +56,7 @@ from swarmd.backends.base import (
     StateChanged,
     TxDone,
     emit_event,
+    tx_lead_s,
 )
 from swarmd.config import ConfigError
 from swarmd.sim.clock import TICKS_PER_S
@@ -66,7 +67,6 @@ __all__ = ["RadioSettings", "SerialBackend", "SerialOptions", "config_message", 
 log = logging.getLogger("swarmd.backends.serial")
 
 _TS_MASK: Final = (1 << 40) - 1
-_HALF_WRAP: Final = 1 << 39
 _U32: Final = 0xFFFF_FFFF
 #: MAC header (9 bytes) and FCS (2) the module adds around each frame.
 MAC_OVERHEAD: Final = 11
@@ -179,10 +179,6 @@ def config_message(radio: RadioSettings, address: int) -> sp.Config:
         tx_power=radio.tx_power,
         pg_delay=radio.pg_delay,
     )
-
-
-def _signed(delta: int) -> int:
-    return ((delta + _HALF_WRAP) & _TS_MASK) - _HALF_WRAP
 
 
 class _SessionEnd(Exception):
@@ -561,11 +557,7 @@ class SerialBackend:
             self._fail(handle, "busy")
             return
         now = time.monotonic()
-        ahead = 0.0
-        if at_ts is not None:
-            radio_now = self.radio_time()
-            if radio_now is not None:
-                ahead = max(0.0, _signed(at_ts - radio_now) / TICKS_PER_S)
+        ahead = tx_lead_s(at_ts, self.radio_time())
         link.send(sp.Tx(handle, frame, at_ts))
         self._pending.add(handle, now + ahead + self.options.tx_timeout_s)
 

@@ -67,6 +67,7 @@ from swarmd.backends.base import (
     StateChanged,
     TxDone,
     emit_event,
+    tx_lead_s,
 )
 from swarmd.backends.medium_wire import (
     AirRecord,
@@ -75,13 +76,13 @@ from swarmd.backends.medium_wire import (
     find_odometry,
     scan_bundle_for,
 )
+from swarmd.mac.dstwr import signed_delta
 from swarmd.sim.clock import TICKS_PER_S
 
 __all__ = ["ZenohMediumBackend"]
 
 _TS_WRAP: Final = 1 << 40
 _TS_MASK: Final = _TS_WRAP - 1
-_HALF_WRAP: Final = _TS_WRAP >> 1
 _U32: Final = 0xFFFF_FFFF
 
 #: Options of ``backends.zenoh`` in the node configuration, with their defaults.
@@ -137,11 +138,6 @@ MEDIUM_PUBLISHER: Final[dict[str, Any]] = {
 }
 
 
-def _signed(delta: int) -> int:
-    """A 40-bit difference as a signed number of ticks."""
-    return ((delta + _HALF_WRAP) & _TS_MASK) - _HALF_WRAP
-
-
 def _options(config: dict[str, Any]) -> dict[str, float | int]:
     out = dict(OPTIONS)
     for name, value in config.items():
@@ -174,7 +170,7 @@ class _ClockEstimate:
         if samples:
             last_ticks, last_at = samples[-1]
             predicted = last_ticks + round((at - last_at) * TICKS_PER_S)
-            if abs(_signed(ticks - predicted)) > _CLOCK_JUMP_TICKS:
+            if abs(signed_delta(ticks, predicted)) > _CLOCK_JUMP_TICKS:
                 samples.clear()  # a different world, or a clock that jumped
         samples.append((ticks, at))
 
@@ -189,7 +185,7 @@ class _ClockEstimate:
         lead = 0
         for ticks, at in samples:
             # A sample that predicts a later reading saw less network delay.
-            d = _signed(ticks + round((now - at) * TICKS_PER_S) - best)
+            d = signed_delta(ticks + round((now - at) * TICKS_PER_S), best)
             if d > lead:
                 lead = d
         return (best + lead) & _TS_MASK
@@ -400,10 +396,8 @@ class ZenohMediumBackend:
         if health.state is not BackendState.UP:
             self._fail(handle, "backend-down")
             return handle
-        ahead = 0.0
-        if at_ts is not None:
-            radio_now = self._clock.read(now)
-            ahead = 8.6 if radio_now is None else max(0.0, _signed(at_ts - radio_now) / TICKS_PER_S)
+        # A delayed TX confirms once it is on air: its timeout counts from then.
+        ahead = tx_lead_s(at_ts, self._clock.read(now), unknown_s=8.6)
         try:
             self._pub.put(payload)
         except zenoh.ZError as exc:

@@ -25,6 +25,7 @@ TICK_S = 1.0 / (499.2e6 * 128)
 TS_BITS = 40
 TS_WRAP = 1 << TS_BITS
 TS_MASK = TS_WRAP - 1
+_HALF_WRAP = TS_WRAP >> 1
 #: Speed of light in vacuum, m/s (the firmware's constant).
 SPEED_OF_LIGHT = 299_792_458.0
 #: Metres travelled by light in one tick (~4.69 mm).
@@ -49,6 +50,11 @@ class Fidelity(StrEnum):
 def delta(a: int, b: int) -> int:
     """Duration from ``b`` to ``a`` in ticks, wrap-safe: (a - b) mod 2^40, never negative."""
     return (a - b) & TS_MASK
+
+
+def signed_delta(a: int, b: int) -> int:
+    """``a - b`` in ticks as the nearer way round the wrap: -2^39 .. 2^39 - 1 (±8.6 s)."""
+    return ((a - b + _HALF_WRAP) & TS_MASK) - _HALF_WRAP
 
 
 def ts(value: int) -> int:

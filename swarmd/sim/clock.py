@@ -19,15 +19,13 @@ import math
 from dataclasses import dataclass
 from random import Random
 
-from swarmd.mac.dstwr import TICK_S, TS_MASK, TS_WRAP
+from swarmd.mac.dstwr import TICK_S, TS_MASK, TS_WRAP, signed_delta
 
 __all__ = ["TICKS_PER_S", "TICK_S", "NodeClock"]
 
 #: DW3000 ticks per second (499.2 MHz * 128), an exact integer.
 TICKS_PER_S = 499_200_000 * 128
 assert abs(TICKS_PER_S * TICK_S - 1.0) < 1e-12
-
-_HALF_WRAP = TS_WRAP >> 1
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,7 +73,7 @@ class NodeClock:
         """
         whole, extra = self._reading(near_true_time)
         now = whole + math.floor(extra + 0.5)
-        ahead = ((local_ticks - now + _HALF_WRAP) & TS_MASK) - _HALF_WRAP
+        ahead = signed_delta(local_ticks, now)
         delta_ticks = float(now - whole + ahead) - extra
         return near_true_time + delta_ticks / (TICKS_PER_S * self.rate)
 

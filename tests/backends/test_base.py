@@ -1,8 +1,9 @@
-"""PendingTx, the TX accounting every backend shares: a confirmation is settled, late or unknown."""
+"""What every backend shares: TX accounting (PendingTx) and the lead of a delayed TX."""
 
 from __future__ import annotations
 
-from swarmd.backends.base import PendingTx
+from swarmd.backends.base import PendingTx, tx_lead_s
+from swarmd.sim.clock import TICKS_PER_S
 
 
 def test_a_confirmation_settles_its_handle_once() -> None:
@@ -45,3 +46,11 @@ def test_clear_fails_everything_and_forgets_the_timeouts() -> None:
     assert pending.clear() == [2]
     assert len(pending) == 0 and pending.next_deadline() is None
     assert pending.settle(1) == "unknown-handle"  # a new session: the old handles mean nothing
+
+
+def test_the_lead_of_a_delayed_tx_counts_across_the_clock_wrap() -> None:
+    now = (1 << 40) - TICKS_PER_S // 10  # 0.1 s before the 40-bit clock wraps
+    assert tx_lead_s(None, now) == 0.0  # immediate
+    assert abs(tx_lead_s((now + 2 * TICKS_PER_S) % (1 << 40), now) - 2.0) < 1e-9
+    assert tx_lead_s(now - TICKS_PER_S, now) == 0.0  # already due: no lead
+    assert tx_lead_s(now, None) == 0.0 and tx_lead_s(now, None, unknown_s=8.6) == 8.6
