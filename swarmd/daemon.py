@@ -18,10 +18,13 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
-from swarmd.backends.base import load_backend
+from swarmd.backends.base import BackendState, load_backend
 from swarmd.config import NodeConfig, RouterConfig, ZenohSection, zenoh_config
+
+if TYPE_CHECKING:
+    from swarmd.node import Node
 
 _T = TypeVar("_T")
 
@@ -242,28 +245,35 @@ async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = 
                 session=session,
             )
             nodes.append(Node(config, session=session, backend=backend, outbox=outbox))
-        interval = notifier.watchdog_interval()
-        if interval is not None:
-            last = [0.0]
+        waiting = {node.address for node in nodes}
+        if notifier.enabled:
+            interval = notifier.watchdog_interval()
             loop = asyncio.get_running_loop()
+            pinged = [0.0]
+            shown_at = [0.0]
+            shown = [status_line(nodes)]
 
             def tick() -> None:
+                """Every deadline served: the watchdog, and STATUS= when the radios change."""
                 now = loop.time()
-                if now - last[0] >= interval:
+                if interval is not None and now - pinged[0] >= interval:
                     notifier.watchdog()
-                    last[0] = now
+                    pinged[0] = now
+                if not waiting and now - shown_at[0] >= _STATUS_S:
+                    shown_at[0] = now
+                    line = status_line(nodes)
+                    if line != shown[0]:
+                        notifier.status(line)
+                        shown[0] = line
 
             for node in nodes:
                 node.on_tick = tick
-
-        waiting = {node.address for node in nodes}
 
         def ready_for(address: int) -> Callable[[], None]:
             def ready() -> None:
                 waiting.discard(address)
                 if not waiting:
-                    names = ", ".join(str(n.address) for n in nodes)
-                    notifier.ready(f"node{'s' if len(nodes) > 1 else ''} {names} ranging")
+                    notifier.ready(status_line(nodes))
 
             return ready
 
@@ -281,6 +291,25 @@ async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = 
     finally:
         await close_session(session)
     return 0
+
+
+#: STATUS= is brought up to date at most this often, s.
+_STATUS_S = 1.0
+
+
+def status_line(nodes: Sequence[Node]) -> str:
+    """The one line ``systemctl status`` shows: which nodes range, which radios are not up."""
+    ranging = [n for n in nodes if n.backend.health.state is BackendState.UP]
+    parts = []
+    if ranging:
+        names = ", ".join(str(n.address) for n in ranging)
+        parts.append(f"node{'s' if len(ranging) > 1 else ''} {names} ranging")
+    for n in nodes:
+        health = n.backend.health
+        if health.state is not BackendState.UP:
+            detail = f": {health.detail}" if health.detail else ""
+            parts.append(f"node {n.address}: radio {health.state.value}{detail}")
+    return "; ".join(parts)
 
 
 def check_shared_process(configs: Sequence[NodeConfig]) -> None:

@@ -94,6 +94,8 @@ LATE_TX_S: Final = 0.005
 TX_LEAD_S: Final = 0.005
 #: asyncio may run a timer this much before its time; a deadline this close counts as due, s.
 _EARLY_S: Final = 1e-6
+#: Longest the node's timer sleeps, s (the systemd watchdog wants a ping every 5 s).
+_ALIVE_S: Final = 1.0
 _LATE_TICKS: Final = round(LATE_TX_S * TICKS_PER_S)
 #: A delayed TX is "at its time" when on air within this of the instant asked for: the
 #: DW3000 schedules in units of 512 ticks (8 ns), ignoring the low 9 bits of the time.
@@ -319,6 +321,9 @@ class Node:
         # The deadlines (monotonic, s) and the one timer that serves them.
         self._next_tx = math.inf
         self._next_publish = math.inf
+        #: The timer wakes at least this often (on_tick, the watchdog, must not depend on a
+        #: node having frequent deadlines: an onboard node with a long publish interval).
+        self._next_alive = math.inf
         self._timer: asyncio.TimerHandle | None = None
         self._timer_at = math.inf
         #: Set (with an exception) when a timer callback fails: the node must stop.
@@ -389,6 +394,7 @@ class Node:
         if self._onboard:
             self._next_tx = math.inf
         self._next_publish = now + self.config.publish.interval_s
+        self._next_alive = now + _ALIVE_S
         self._failed = loop.create_future()
         self._arm(loop.time())
         reader = loop.create_task(self._read_events(), name=f"swarmd-node-{self.address}-events")
@@ -428,7 +434,12 @@ class Node:
     def _arm(self, now: float) -> None:
         """Point the one timer at the earliest deadline (moving it only when that changed)."""
         timer = self.core.get_timer()
-        due = min(self._tx_due(), self._next_publish, timer if timer is not None else math.inf)
+        due = min(
+            self._tx_due(),
+            self._next_publish,
+            self._next_alive,
+            timer if timer is not None else math.inf,
+        )
         if due == self._timer_at and self._timer is not None:
             return
         if self._timer is not None:
@@ -464,6 +475,7 @@ class Node:
                 self._next_publish += self.config.publish.interval_s
                 if self._next_publish < now:
                     self._next_publish = now + self.config.publish.interval_s
+            self._next_alive = now + _ALIVE_S
             if self.on_tick is not None:
                 self.on_tick()
         except Exception as exc:  # a bug: stop the node (as an exception in a task would)

@@ -82,8 +82,8 @@ class Swarm:
         self.alive: dict[str, bool] = {}
         self.payloads: dict[str, list[dict[str, Any]]] = {}
 
-    def spawn(self, name: str, *args: str) -> None:
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
+    def spawn(self, name: str, *args: str, env: dict[str, str] | None = None) -> None:
+        env = dict(os.environ, PYTHONPATH=str(ROOT), **(env or {}))
         self.procs[name] = subprocess.Popen(
             [sys.executable, "-m", "swarmd", *args],
             env=env,

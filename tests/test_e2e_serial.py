@@ -9,6 +9,7 @@ public zenoh API, as in ``test_e2e_daemon``.
 from __future__ import annotations
 
 import signal
+import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -39,6 +40,21 @@ class SerialSwarm(Swarm):
     def __init__(self, endpoint: str, port: Path) -> None:
         super().__init__(endpoint)
         self.port = port
+        #: The serial node's systemd notify socket (it runs as if under Type=notify).
+        self.notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.notify.bind(str(port.with_name("notify")))
+        self.notify.settimeout(0.1)
+        self.statuses: list[str] = []
+
+    def status(self) -> str:
+        """The serial node's latest STATUS= (reading what arrived since the last call)."""
+        while True:
+            try:
+                message = self.notify.recv(4096).decode()
+            except TimeoutError:
+                break
+            self.statuses += [f[7:] for f in message.split("\n") if f.startswith("STATUS=")]
+        return self.statuses[-1] if self.statuses else ""
 
     def spawn_emulator(self) -> None:
         self.spawn(
@@ -93,11 +109,13 @@ def swarm(tmp_path: Path) -> Iterator[SerialSwarm]:
             "run",
             "--config",
             str(node_config(tmp_path / "node.toml", endpoint, sw.port)),
+            env={"NOTIFY_SOCKET": str(sw.port.with_name("notify"))},
         )
         assert sw.wait(lambda: all(sw.alive.get(str(a)) for a in NODES), timeout=30), sw.alive
         yield sw
     finally:
         shut_down(sw.procs.values(), subs, session)
+        sw.notify.close()
 
 
 def test_a_serial_node_ranges_with_virtual_nodes_and_survives_its_module_going_away(
@@ -119,12 +137,16 @@ def test_a_serial_node_ranges_with_virtual_nodes_and_survives_its_module_going_a
     assert backend["name"] == "serial" and backend["dropped"] == {}
     assert backend["tx_done"] > 0 and backend["rx_frames"] > 0
 
+    assert swarm.status() == f"node {SERIAL} ranging"  # READY's, in systemctl status
+
     # The module goes away: the node stays up and says so, then picks the module up again.
     assert swarm.stop("emulator") == 0
     assert swarm.wait(lambda: swarm.backend(SERIAL).get("state") == "down", 5.0)
     assert swarm.procs[f"node{SERIAL}"].poll() is None and swarm.alive[str(SERIAL)]
+    assert swarm.wait(lambda: swarm.status().startswith(f"node {SERIAL}: radio down"), 3.0)
     swarm.spawn_emulator()
     assert swarm.wait(lambda: swarm.backend(SERIAL).get("state") == "up", 10.0)
+    assert swarm.wait(lambda: swarm.status() == f"node {SERIAL} ranging", 3.0), swarm.statuses
     back = time.monotonic()
     expected = {(SERIAL, a) for a in VIRTUAL} | {(a, SERIAL) for a in VIRTUAL}
     assert swarm.wait(lambda: expected <= swarm.ranged_pairs(back), 5.0)

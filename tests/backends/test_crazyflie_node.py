@@ -31,13 +31,15 @@ from tests.test_node import _Session
 CONSTANT = Odometry(0.0, vx=0.5, vy=-0.25, yaw_rate=0.3, height=1.2, cf_time_ms=0)
 
 
-async def _node(mode: str, **options: Any) -> tuple[FakeCrazyflie, LoopbackRadio, Node, _Session]:
+async def _node(
+    mode: str, publish: dict[str, Any] | None = None, **options: Any
+) -> tuple[FakeCrazyflie, LoopbackRadio, Node, _Session]:
     radio = LoopbackRadio()
     fake = FakeCrazyflie(radio, address=3, port=0, odometry=CONSTANT, onboard=mode == "onboard")
     uri = await fake.start()
     config = NodeConfig.model_validate({
         "node": {"address": 3, "backend": "crazyflie"}, "estimation": {"enabled": True},
-        "schedule": {"min_ms": 20.0, "max_ms": 30.0},
+        "schedule": {"min_ms": 20.0, "max_ms": 30.0}, "publish": publish or {},
     })  # fmt: skip
     backend = CrazyflieBackend({"uri": uri, **FAST, "mode": mode, "odometry_period_ms": 20,
                                 **options}, swarm="demo", address=3)  # fmt: skip
@@ -121,4 +123,18 @@ async def test_onboard_mode_fuses_the_firmwares_distances_with_the_neighbours_st
         assert node.frames_sent == 0
     finally:
         mover.cancel()
+        await fake.close()
+
+
+async def test_an_onboard_node_with_a_long_publish_interval_still_ticks_the_watchdog() -> None:
+    # No transmissions and a publication every 30 s: the timer must still wake (and ping
+    # systemd's watchdog, which wants one every 5 s) at least every second.
+    fake, _, node, _ = await _node("onboard", publish={"interval_s": 30.0}, onboard_peers=[2])
+    ticks: list[float] = []
+    node.on_tick = lambda: ticks.append(asyncio.get_running_loop().time())
+    try:
+        await _run(node, lambda: len(ticks) >= 3, timeout=6.0)
+        gaps = [b - a for a, b in itertools.pairwise(ticks)]
+        assert max(gaps) < 1.5, gaps
+    finally:
         await fake.close()
