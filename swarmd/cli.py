@@ -14,6 +14,7 @@ import math
 import re
 import sys
 from collections.abc import Callable, Coroutine, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO, TypeVar
 
@@ -90,20 +91,27 @@ def _swarm_name(text: str) -> str:
 
 def _add_ranging_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
+        "--scenario",
+        metavar="SCENARIO.toml",
+        help="take every ranging setting from this scenario's [ranging] (the one 'swarmd sim "
+        "--trace' ran), so that the replay computes the simulation's distances; the flags "
+        "below override it",
+    )
+    p.add_argument(
         "--protocol",
-        default="srv2",
+        default=None,
         choices=["srv2", "srv1", "srv1-paper", "ieee"],
-        help="ranging protocol (default: srv2)",
+        help="ranging protocol (default: srv2, or the scenario's)",
     )
     p.add_argument(
         "--k",
         type=_POSITIVE_INT,
         default=None,
-        help="carried TX stamps (default: 5 for srv2, 1 otherwise)",
+        help="carried TX stamps (default: 5 for srv2, 1 otherwise, or the scenario's)",
     )
     p.add_argument(
         "--fidelity",
-        default="fixed",
+        default=None,
         choices=["fixed", "firmware"],
         help="'fixed' (default): wrap-aware window and range check before narrowing; "
         "'firmware': the reference code bit for bit",
@@ -111,23 +119,30 @@ def _add_ranging_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--antenna-delay-correction",
         type=int,
-        default=0,
+        default=None,
         metavar="TICKS",
-        help="added to every ToF, in DW3000 ticks (4.69 mm each); see docs/calibration.md",
+        help="added to every ToF, in DW3000 ticks (4.69 mm each; default 0, or the "
+        "scenario's); see docs/calibration.md",
     )
 
 
 def _ranging_config(args: argparse.Namespace) -> RangingConfig:
     from swarmd.mac.dstwr import Fidelity
-    from swarmd.mac.ranging import ProtocolName, RangingConfig
+    from swarmd.mac.ranging import ProtocolName
+    from swarmd.sim.scenario import RangingSection
 
+    base = RangingSection() if args.scenario is None else _load_scenario(args.scenario).ranging
+    chosen: dict[str, Any] = {}
+    if args.protocol is not None:
+        chosen["protocol"] = ProtocolName(args.protocol)
+    if args.k is not None:
+        chosen["k"] = args.k
+    if args.fidelity is not None:
+        chosen["fidelity"] = Fidelity(args.fidelity)
+    if args.antenna_delay_correction is not None:
+        chosen["antenna_delay_correction_ticks"] = args.antenna_delay_correction
     try:
-        return RangingConfig(
-            protocol=ProtocolName(args.protocol),
-            k=args.k,
-            fidelity=Fidelity(args.fidelity),
-            antenna_delay_correction_ticks=args.antenna_delay_correction,
-        )
+        return replace(base.to_config(), **chosen)
     except ValueError as exc:
         raise InputError(str(exc)) from exc
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -81,6 +82,33 @@ def test_trace_round_trip_gives_identical_distances(tmp_path: Path) -> None:
     ]  # fmt: skip
     assert len(from_sim) > 500
     assert sorted(from_replay) == sorted(from_sim)
+
+
+def test_replay_with_the_scenario_computes_the_simulations_distances(tmp_path: Path) -> None:
+    """swarmd sim --trace, then swarmd replay --scenario: every ranging setting carried over."""
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(
+        'name = "settings"\nnodes = 10\nduration_s = 4.0\nseed = 3\n'
+        '[mobility]\nmodel = "static-random"\nbox_m = [4.0, 4.0, 0.5]\n'
+        '[ranging]\nk = 3\nmax_units = 4\nselection = "bus-boarding"\nmax_clock_ppm = 0.2\n'
+        "antenna_delay_correction_ticks = 7\n"
+    )
+    result, trace = tmp_path / "r.json", tmp_path / "t.jsonl"
+    args = ["sim", str(scenario), "--out", str(result), "--trace", str(trace), "--quiet"]
+    assert main(args, out=io.StringIO()) == 0
+    sim_distances = json.loads(result.read_text())["totals"]["distances"]["total"]
+
+    def replay(*extra: str) -> list[dict[str, Any]]:
+        out = io.StringIO()
+        assert main(["replay", str(trace), *extra], out=out) == 0
+        return [json.loads(line) for line in out.getvalue().splitlines()]
+
+    carried = replay("--scenario", str(scenario))
+    assert len(carried) == sim_distances > 100
+    assert len(replay()) != sim_distances  # replay's defaults are other settings
+    # A flag still overrides the scenario: here the antenna-delay correction (7 ticks).
+    corrected = replay("--scenario", str(scenario), "--antenna-delay-correction", "0")
+    assert [d["tof_ticks"] + 7 for d in corrected] == [d["tof_ticks"] for d in carried]
 
 
 def test_receptions_are_processed_after_airtime_and_service() -> None:
