@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import asyncio
 import importlib
+from collections import deque
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Final, NamedTuple, Protocol
 
-from swarmd.mac.dstwr import signed_delta
+from swarmd.mac.dstwr import TS_MASK, signed_delta
 from swarmd.mac.message import SenderState
 from swarmd.sim.clock import TICKS_PER_S
 
@@ -197,6 +198,55 @@ def tx_lead_s(at_ts: int | None, radio_now: int | None, unknown_s: float = 0.0) 
     if radio_now is None:
         return unknown_s
     return max(0.0, signed_delta(at_ts, radio_now) / TICKS_PER_S)
+
+
+class RadioClock:
+    """The radio's clock, from (stamp, monotonic time the radio read it) samples.
+
+    A sample reaches the host late by the link's delay, never early, so of the recent
+    samples the one that predicts the latest reading now saw the least delay: that is
+    the estimate. A sample far from the others means the clock jumped (a reset, another
+    world): the old ones are dropped.
+    """
+
+    __slots__ = ("_samples",)
+
+    #: Samples older than this do not take part, s.
+    WINDOW_S: Final = 2.0
+    #: A sample this far (ticks) from the prediction means the clock jumped.
+    JUMP_TICKS: Final = int(0.005 * TICKS_PER_S)
+
+    def __init__(self) -> None:
+        #: (ticks, monotonic time at which the radio read ``ticks``), oldest first.
+        self._samples: deque[tuple[int, float]] = deque(maxlen=64)
+
+    def reset(self) -> None:
+        self._samples.clear()
+
+    def add(self, ticks: int, at: float) -> None:
+        samples = self._samples
+        if samples:
+            last_ticks, last_at = samples[-1]
+            predicted = last_ticks + round((at - last_at) * TICKS_PER_S)
+            if abs(signed_delta(ticks, predicted)) > self.JUMP_TICKS:
+                samples.clear()
+        samples.append((ticks, at))
+
+    def read(self, now: float) -> int | None:
+        """The radio's clock at monotonic time ``now`` (None before any sample)."""
+        samples = self._samples
+        while samples and samples[0][1] < now - self.WINDOW_S and len(samples) > 1:
+            samples.popleft()
+        if not samples:
+            return None
+        ref_ticks, ref_at = samples[-1]
+        best = ref_ticks + round((now - ref_at) * TICKS_PER_S)
+        lead = 0
+        for ticks, at in samples:
+            d = signed_delta(ticks + round((now - at) * TICKS_PER_S), best)
+            if d > lead:
+                lead = d
+        return (best + lead) & TS_MASK
 
 
 class PendingTx:

@@ -75,6 +75,7 @@ from swarmd.backends.base import (
     LinkQuality,
     Odometry,
     PendingTx,
+    RadioClock,
     RxFrame,
     SensorEvent,
     StateChanged,
@@ -108,7 +109,6 @@ from swarmd.backends.crtp_frames import (
     encode_message,
     odometry_from_log,
 )
-from swarmd.sim.clock import TICKS_PER_S
 
 __all__ = ["CrazyflieBackend", "CrazyflieConfig", "SensorEvent"]
 
@@ -456,7 +456,10 @@ class CrazyflieBackend:
         #: Whether the link has been UP before (only then is UP again a reconnection).
         self._was_up = False
         #: (radio clock, monotonic time it was read) of the freshest stamp.
-        self._clock: tuple[int, float] | None = None
+        #: The DW3000 clock, from the app's HEARTBEATs and HELLO_REPLY: stamped as they are
+        #: sent, one packet each, ahead of RX messages (an RX or TX_DONE stamp is older
+        #: than its message by the fragments' transfer: not a clock reading).
+        self._clock = RadioClock()
         self._odometry: Odometry | None = None
         self._distances = OnboardDistances(self.config.onboard_peers, self.config.onboard_variable)
         self._states = NeighborStates(self.config.onboard_peers, self.config.onboard_state_variable)
@@ -528,14 +531,11 @@ class CrazyflieBackend:
         return handle
 
     def radio_time(self) -> int | None:
-        """The DW3000 clock now, from the freshest stamp the Crazyflie sent (None before).
+        """The DW3000 clock now, from the app's HEARTBEATs (None before the first).
 
         Good to the radio link's one-way latency (about 1 ms over a Crazyradio).
         """
-        if self._clock is None:
-            return None
-        ticks, at = self._clock
-        return (ticks + round((time.monotonic() - at) * TICKS_PER_S)) & _TS_MASK
+        return self._clock.read(time.monotonic())
 
     def latest_odometry(self, max_age_s: float = 0.5) -> Odometry | None:
         """The newest odometry sample, unless it is older than ``max_age_s``."""
@@ -727,7 +727,6 @@ class CrazyflieBackend:
         health = self.health
         if isinstance(msg, RxMsg):
             health.rx_frames += 1
-            self._clock = (msg.rx_ts, arrival)
             quality = LinkQuality(msg.rx_power_dbm, msg.fp_power_dbm)
             self._emit(RxFrame(msg.frame, msg.rx_ts, quality))
         elif isinstance(msg, TxDoneMsg):
@@ -737,11 +736,10 @@ class CrazyflieBackend:
                 self._fail(msg.handle, msg.status.label)
             else:
                 health.tx_done += 1
-                self._clock = (msg.tx_ts, arrival)
                 self._emit(TxDone(msg.handle, msg.tx_ts, "ok"))
         elif isinstance(msg, Heartbeat):
             self._app_alive = time.monotonic()
-            self._clock = (msg.radio_ts, arrival)
+            self._clock.add(msg.radio_ts, arrival)
             # The app's own losses since boot (docs/crazyflie-protocol.md, HEARTBEAT).
             health.device = {
                 "rx_overflows": msg.rx_overflows,
@@ -749,7 +747,7 @@ class CrazyflieBackend:
                 "uwb_rx_dropped": msg.uwb_rx_dropped,
             }
         elif isinstance(msg, HelloReply):
-            self._clock = (msg.radio_ts, arrival)
+            self._clock.add(msg.radio_ts, arrival)
             if self._hello is not None and not self._hello.done():
                 self._hello.set_result(msg)
         elif isinstance(msg, ErrorMsg):

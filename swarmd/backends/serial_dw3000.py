@@ -52,6 +52,7 @@ from swarmd.backends.base import (
     BackendState,
     LinkQuality,
     PendingTx,
+    RadioClock,
     RxFrame,
     StateChanged,
     TxDone,
@@ -59,7 +60,6 @@ from swarmd.backends.base import (
     tx_lead_s,
 )
 from swarmd.config import ConfigError
-from swarmd.sim.clock import TICKS_PER_S
 from swarmd.sim.scenario import format_validation_error
 
 __all__ = ["RadioSettings", "SerialBackend", "SerialOptions", "config_message", "parse_options"]
@@ -266,7 +266,8 @@ class SerialBackend:
         self._pending = PendingTx()
         self._next_handle = 1
         self._nonce = 0
-        self._clock: tuple[int, float] | None = None
+        #: The module's clock, from its HEARTBEATs and TIME answers.
+        self._clock = RadioClock()
         self._last_heartbeat = 0.0
         self._radio_ok = True
         self._was_up = False
@@ -334,11 +335,9 @@ class SerialBackend:
 
     def radio_time(self) -> int | None:
         """The module's clock now, from its last HEARTBEAT or TIME (None when not UP)."""
-        clock = self._clock
-        if clock is None or self.health.state is not BackendState.UP:
+        if self.health.state is not BackendState.UP:
             return None
-        ticks, at = clock
-        return (ticks + round((time.monotonic() - at) * TICKS_PER_S)) & _TS_MASK
+        return self._clock.read(time.monotonic())
 
     def _frame_limit(self, module: sp.HelloAck) -> int:
         phy = 127 if self.config_message.phr_mode == 0 else sp.MAX_FRAME
@@ -393,7 +392,7 @@ class SerialBackend:
             up_before = self.health.state is BackendState.UP
             self._fail_outstanding()
             self.module = None
-            self._clock = None
+            self._clock.reset()
             self._set_state(BackendState.DOWN, outcome.detail)
             if outcome.fatal:
                 wait = opts.reconnect_max_s
@@ -504,7 +503,7 @@ class SerialBackend:
                 and isinstance(frame.msg, sp.Time)
                 and frame.msg.sys_time is not None
             ):
-                self._clock = (frame.msg.sys_time, time.monotonic())
+                self._clock.add(frame.msg.sys_time, time.monotonic())
 
     async def _run_up(self, link: _Link) -> None:
         loop = asyncio.get_running_loop()
@@ -598,7 +597,7 @@ class SerialBackend:
             self._on_heartbeat(link, msg)
         elif isinstance(msg, sp.Time):
             if msg.sys_time is not None:
-                self._clock = (msg.sys_time, time.monotonic())
+                self._clock.add(msg.sys_time, time.monotonic())
         elif isinstance(msg, sp.Error):
             self._on_error(msg)
         else:
@@ -636,7 +635,7 @@ class SerialBackend:
             "radio_rx_errors": msg.radio_rx_errors, "rx_overruns": msg.rx_overruns, **errors,
         }  # fmt: skip
         if msg.flags & sp.HB_TIME_VALID:
-            self._clock = (msg.sys_time, time.monotonic())
+            self._clock.add(msg.sys_time, time.monotonic())
         if self.module is None:
             return  # still in the handshake
         if not msg.flags & sp.HB_CONFIGURED:

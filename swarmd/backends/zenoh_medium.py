@@ -62,6 +62,7 @@ from swarmd.backends.base import (
     LinkQuality,
     Odometry,
     PendingTx,
+    RadioClock,
     RxFrame,
     SensorEvent,
     StateChanged,
@@ -76,7 +77,6 @@ from swarmd.backends.medium_wire import (
     find_odometry,
     scan_bundle_for,
 )
-from swarmd.mac.dstwr import signed_delta
 from swarmd.sim.clock import TICKS_PER_S
 
 __all__ = ["ZenohMediumBackend"]
@@ -102,10 +102,6 @@ OPTIONS: Final[dict[str, float | int]] = {
     "max_queue": 10_000,
 }
 
-#: Samples older than this do not take part in the clock estimate, s.
-_CLOCK_WINDOW_S: Final = 2.0
-#: A sample this far (ticks) from the current estimate means the clock jumped: start over.
-_CLOCK_JUMP_TICKS: Final = int(0.005 * TICKS_PER_S)
 _SWEEP_S: Final = 0.25
 
 
@@ -154,41 +150,6 @@ def _options(config: dict[str, Any]) -> dict[str, float | int]:
     if not out["tx_timeout_s"] > 0:
         raise ValueError("backends.zenoh.tx_timeout_s: must be > 0")
     return out
-
-
-class _ClockEstimate:
-    """Our radio clock from (stamp, monotonic time the radio read it) pairs."""
-
-    __slots__ = ("_samples",)
-
-    def __init__(self) -> None:
-        #: (ticks, monotonic time at which the radio read ``ticks``), oldest first.
-        self._samples: deque[tuple[int, float]] = deque(maxlen=64)
-
-    def add(self, ticks: int, at: float) -> None:
-        samples = self._samples
-        if samples:
-            last_ticks, last_at = samples[-1]
-            predicted = last_ticks + round((at - last_at) * TICKS_PER_S)
-            if abs(signed_delta(ticks, predicted)) > _CLOCK_JUMP_TICKS:
-                samples.clear()  # a different world, or a clock that jumped
-        samples.append((ticks, at))
-
-    def read(self, now: float) -> int | None:
-        samples = self._samples
-        while samples and samples[0][1] < now - _CLOCK_WINDOW_S and len(samples) > 1:
-            samples.popleft()
-        if not samples:
-            return None
-        ref_ticks, ref_at = samples[-1]
-        best = ref_ticks + round((now - ref_at) * TICKS_PER_S)
-        lead = 0
-        for ticks, at in samples:
-            # A sample that predicts a later reading saw less network delay.
-            d = signed_delta(ticks + round((now - at) * TICKS_PER_S), best)
-            if d > lead:
-                lead = d
-        return (best + lead) & _TS_MASK
 
 
 class _AirTap:
@@ -310,7 +271,7 @@ class ZenohMediumBackend:
         self._next_handle = 1
         #: Outstanding handles -> monotonic deadline for their TxDone.
         self._pending = PendingTx()
-        self._clock = _ClockEstimate()
+        self._clock = RadioClock()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._pub: Any = None
         self._entities: list[Any] = []

@@ -116,6 +116,11 @@ async def test_transmit_and_receive_through_the_app_channel() -> None:
         radio.inject(b"\x01" * 90, rx_ts=123_456_789, quality=LinkQuality(-81.5, -84.25))
         rx = await next_event(backend.events, RxFrame)
         assert rx == RxFrame(b"\x01" * 90, 123_456_789, LinkQuality(-81.5, -84.25))
+        # That stamp is the frame's, read before its fragments crossed the link: it does not
+        # move the clock estimate, which only the app's HEARTBEATs (stamped as sent) feed.
+        ours, theirs = backend.radio_time(), radio.radio_time()
+        assert ours is not None and theirs is not None
+        assert abs(((ours - theirs + (1 << 39)) % (1 << 40)) - (1 << 39)) < 0.05 * 63.8976e9
         assert backend.health.tx_done == 1 and backend.health.rx_frames == 1
         # The app's own loss counters (its HEARTBEAT) are in health too.
         await wait_for(lambda: bool(backend.health.device), 2.0, "an app heartbeat")
