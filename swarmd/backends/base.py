@@ -200,7 +200,7 @@ def tx_lead_s(at_ts: int | None, radio_now: int | None, unknown_s: float = 0.0) 
     return max(0.0, signed_delta(at_ts, radio_now) / TICKS_PER_S)
 
 
-class RadioClock:
+class RadioClockEstimate:
     """The radio's clock, from (stamp, monotonic time the radio read it) samples.
 
     A sample reaches the host late by the link's delay, never early, so of the recent

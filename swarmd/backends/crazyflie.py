@@ -75,7 +75,7 @@ from swarmd.backends.base import (
     LinkQuality,
     Odometry,
     PendingTx,
-    RadioClock,
+    RadioClockEstimate,
     RxFrame,
     SensorEvent,
     StateChanged,
@@ -459,7 +459,7 @@ class CrazyflieBackend:
         #: The DW3000 clock, from the app's HEARTBEATs and HELLO_REPLY: stamped as they are
         #: sent, one packet each, ahead of RX messages (an RX or TX_DONE stamp is older
         #: than its message by the fragments' transfer: not a clock reading).
-        self._clock = RadioClock()
+        self._clock = RadioClockEstimate()
         self._odometry: Odometry | None = None
         self._distances = OnboardDistances(self.config.onboard_peers, self.config.onboard_variable)
         self._states = NeighborStates(self.config.onboard_peers, self.config.onboard_state_variable)

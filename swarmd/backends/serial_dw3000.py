@@ -52,7 +52,7 @@ from swarmd.backends.base import (
     BackendState,
     LinkQuality,
     PendingTx,
-    RadioClock,
+    RadioClockEstimate,
     RxFrame,
     StateChanged,
     TxDone,
@@ -267,7 +267,7 @@ class SerialBackend:
         self._next_handle = 1
         self._nonce = 0
         #: The module's clock, from its HEARTBEATs and TIME answers.
-        self._clock = RadioClock()
+        self._clock = RadioClockEstimate()
         self._last_heartbeat = 0.0
         self._radio_ok = True
         self._was_up = False

@@ -62,7 +62,7 @@ from swarmd.backends.base import (
     LinkQuality,
     Odometry,
     PendingTx,
-    RadioClock,
+    RadioClockEstimate,
     RxFrame,
     SensorEvent,
     StateChanged,
@@ -271,7 +271,7 @@ class ZenohMediumBackend:
         self._next_handle = 1
         #: Outstanding handles -> monotonic deadline for their TxDone.
         self._pending = PendingTx()
-        self._clock = RadioClock()
+        self._clock = RadioClockEstimate()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._pub: Any = None
         self._entities: list[Any] = []
