@@ -40,6 +40,7 @@ class HostRefused(Exception):
 def _serve(main: Coroutine[Any, Any, int]) -> int:
     """Run a daemon's main coroutine; a zenoh session that cannot open is :class:`HostRefused`."""
     import asyncio
+    import signal
 
     from swarmd.daemon import SessionError
 
@@ -47,6 +48,11 @@ def _serve(main: Coroutine[Any, Any, int]) -> int:
         return asyncio.run(main)
     except SessionError as exc:
         raise HostRefused(str(exc)) from None
+    finally:
+        # Wound down: a repeated SIGTERM during the interpreter's own teardown (zenoh's
+        # threads, tens of ms) must not turn a clean exit into death by signal.
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _number(kind: type[int] | type[float], low: float, high: float = math.inf, *,

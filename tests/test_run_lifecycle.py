@@ -119,6 +119,25 @@ def test_an_endpoint_in_use_is_a_one_line_error(command: str) -> None:
     assert "Address already in use" in lines[0] and ".rs:" not in lines[0]
 
 
+def test_sigterm_repeated_while_stopping_still_exits_0() -> None:
+    """systemd (or an impatient user) may signal again during the stop; the exit stays clean.
+    Without care, a SIGTERM during the interpreter's teardown killed the process (-15)."""
+    port = free_port()
+    router = subprocess.Popen([sys.executable, "-m", "swarmd", "router", "--listen",
+                               f"tcp/127.0.0.1:{port}"], stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        wait_port(port, 20.0)
+        deadline = time.monotonic() + 20.0
+        while router.poll() is None and time.monotonic() < deadline:
+            with contextlib.suppress(ProcessLookupError):
+                router.send_signal(signal.SIGTERM)
+            time.sleep(0.003)
+    finally:
+        if router.poll() is None:
+            router.kill()
+    assert router.wait(timeout=10) == 0, router.stderr.read().decode() if router.stderr else ""
+
+
 def _demo(endpoint: str, nodes: int, duration_s: float, tmp: Path) -> subprocess.Popen[bytes]:
     return subprocess.Popen([sys.executable, "-m", "swarmd", "demo", "--nodes", str(nodes),
                              "--duration", str(duration_s), "--listen", endpoint,
