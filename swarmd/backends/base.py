@@ -288,7 +288,8 @@ class PendingTx:
         reason: ``tx-done-late`` (it had timed out) or ``unknown-handle``."""
         if self._deadlines.pop(handle, None) is not None:
             return None
-        if self._timed_out.pop(handle, 0) is None:
+        if handle in self._timed_out:
+            del self._timed_out[handle]
             return "tx-done-late"
         return "unknown-handle"
 
