@@ -12,6 +12,7 @@ import argparse
 import json
 import math
 import re
+import signal
 import sys
 from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import replace
@@ -40,7 +41,6 @@ class HostRefused(Exception):
 def _serve(main: Coroutine[Any, Any, int]) -> int:
     """Run a daemon's main coroutine; a zenoh session that cannot open is :class:`HostRefused`."""
     import asyncio
-    import signal
 
     from swarmd.daemon import SessionError
 
@@ -48,11 +48,6 @@ def _serve(main: Coroutine[Any, Any, int]) -> int:
         return asyncio.run(main)
     except SessionError as exc:
         raise HostRefused(str(exc)) from None
-    finally:
-        # Wound down: a repeated SIGTERM during the interpreter's own teardown (zenoh's
-        # threads, tens of ms) must not turn a clean exit into death by signal.
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _number(kind: type[int] | type[float], low: float, high: float = math.inf, *,
@@ -1126,6 +1121,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
+    """The ``swarmd`` program (``argv`` None: the process's own arguments, and it exits next)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace, TextIO], int] = args.func
@@ -1141,6 +1137,12 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
         return EXIT_OK
     except KeyboardInterrupt:
         return 130
+    finally:
+        if argv is None:
+            # The process exits next: a SIGTERM repeated during the interpreter's teardown
+            # (zenoh's threads, tens of ms) must not turn a clean exit into death by signal.
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 if __name__ == "__main__":
