@@ -205,16 +205,19 @@ class RadioClockEstimate:
 
     A sample reaches the host late by the link's delay, never early, so of the recent
     samples the one that predicts the latest reading now saw the least delay: that is
-    the estimate. A sample far from the others means the clock jumped (a reset, another
-    world): the old ones are dropped.
+    the estimate. A sample well ahead of the prediction, or far behind it (more than any
+    link delay), means the clock jumped (a reset, another world): the old ones are
+    dropped. One merely delayed sample drops nothing.
     """
 
     __slots__ = ("_samples",)
 
     #: Samples older than this do not take part, s.
     WINDOW_S: Final = 2.0
-    #: A sample this far (ticks) from the prediction means the clock jumped.
+    #: A sample this far (ticks) ahead of the prediction means the clock jumped forward...
     JUMP_TICKS: Final = int(0.005 * TICKS_PER_S)
+    #: ... and this far behind it, back (a delayed answer lags by less than a second).
+    JUMP_BACK_TICKS: Final = int(1.0 * TICKS_PER_S)
 
     def __init__(self) -> None:
         #: (ticks, monotonic time at which the radio read ``ticks``), oldest first.
@@ -227,9 +230,12 @@ class RadioClockEstimate:
         samples = self._samples
         if samples:
             last_ticks, last_at = samples[-1]
-            predicted = last_ticks + round((at - last_at) * TICKS_PER_S)
-            if abs(signed_delta(ticks, predicted)) > self.JUMP_TICKS:
-                samples.clear()
+            offset = signed_delta(ticks, last_ticks + round((at - last_at) * TICKS_PER_S))
+            if offset > self.JUMP_TICKS or offset < -self.JUMP_BACK_TICKS:
+                # Against the estimate (which the last sample may lag), before believing it.
+                offset = signed_delta(ticks, self._predict(at))
+                if offset > self.JUMP_TICKS or offset < -self.JUMP_BACK_TICKS:
+                    samples.clear()
         samples.append((ticks, at))
 
     def read(self, now: float) -> int | None:
@@ -239,6 +245,11 @@ class RadioClockEstimate:
             samples.popleft()
         if not samples:
             return None
+        return self._predict(now) & TS_MASK
+
+    def _predict(self, now: float) -> int:
+        """The latest reading any sample predicts for ``now`` (the least delayed one's)."""
+        samples = self._samples
         ref_ticks, ref_at = samples[-1]
         best = ref_ticks + round((now - ref_at) * TICKS_PER_S)
         lead = 0
@@ -246,7 +257,7 @@ class RadioClockEstimate:
             d = signed_delta(ticks + round((now - at) * TICKS_PER_S), best)
             if d > lead:
                 lead = d
-        return (best + lead) & TS_MASK
+        return best + lead
 
 
 class PendingTx:
@@ -268,37 +279,38 @@ class PendingTx:
         return len(self._deadlines)
 
     def add(self, handle: int, deadline: float) -> None:
+        self._timed_out.pop(handle, None)  # a handle number used again
         self._deadlines[handle] = deadline
 
     def next_deadline(self) -> float | None:
         return min(self._deadlines.values(), default=None)
 
     def expire(self, now: float) -> list[int]:
-        """The handles whose deadline has passed, forgotten (but remembered as timed out)."""
-        expired = [h for h, deadline in self._deadlines.items() if deadline <= now]
-        for handle in expired:
+        """The handles whose deadline has passed, now failed (remembered, for a late TX_DONE)."""
+        return self._fail([h for h, deadline in self._deadlines.items() if deadline <= now])
+
+    def fail_all(self) -> list[int]:
+        """Every pending handle, now failed (the device went down; it may still confirm)."""
+        return self._fail(list(self._deadlines))
+
+    def _fail(self, handles: list[int]) -> list[int]:
+        for handle in handles:
             del self._deadlines[handle]
             self._timed_out[handle] = None
         while len(self._timed_out) > self.REMEMBER:
             del self._timed_out[next(iter(self._timed_out))]
-        return expired
+        return handles
 
     def settle(self, handle: int) -> str | None:
         """A confirmation for ``handle``: None if it was pending (now settled), else the drop
-        reason: ``tx-done-late`` (it had timed out) or ``unknown-handle``."""
+        reason: ``tx-done-late`` (it had already failed: timed out, or the device went down)
+        or ``unknown-handle``."""
         if self._deadlines.pop(handle, None) is not None:
             return None
         if handle in self._timed_out:
             del self._timed_out[handle]
             return "tx-done-late"
         return "unknown-handle"
-
-    def clear(self) -> list[int]:
-        """Every pending handle, forgotten (the device went away: they fail at once)."""
-        handles = list(self._deadlines)
-        self._deadlines.clear()
-        self._timed_out.clear()
-        return handles
 
 
 def emit_event(

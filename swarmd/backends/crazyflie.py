@@ -125,6 +125,10 @@ _MAX_LOG_BLOCKS: Final = 16
 _MAX_LOG_VARIABLES: Final = 128
 
 
+#: A connection that lasted this long was a working one: the reconnect backoff restarts, s.
+_HEALTHY_S: Final = 5.0
+
+
 class CrazyflieConfig(BaseModel):
     """``[backends.crazyflie]`` of a node's configuration."""
 
@@ -455,7 +459,6 @@ class CrazyflieBackend:
         self._pending = PendingTx()
         #: Whether the link has been UP before (only then is UP again a reconnection).
         self._was_up = False
-        #: (radio clock, monotonic time it was read) of the freshest stamp.
         #: The DW3000 clock, from the app's HEARTBEATs and HELLO_REPLY: stamped as they are
         #: sent, one packet each, ahead of RX messages (an RX or TX_DONE stamp is older
         #: than its message by the fragments' transfer: not a clock reading).
@@ -499,7 +502,8 @@ class CrazyflieBackend:
             await asyncio.to_thread(link.close)
         self.health.state = BackendState.DOWN
         self.health.detail = "closed"
-        for handle in self._pending.clear():
+        self._clock.reset()
+        for handle in self._pending.fail_all():
             self._fail(handle, "backend-down")
 
     # ---------------------------------------------------------------- radio
@@ -531,7 +535,7 @@ class CrazyflieBackend:
         return handle
 
     def radio_time(self) -> int | None:
-        """The DW3000 clock now, from the app's HEARTBEATs (None before the first).
+        """The DW3000 clock now, from the app's HEARTBEATs (None while not connected).
 
         Good to the radio link's one-way latency (about 1 ms over a Crazyradio).
         """
@@ -560,8 +564,12 @@ class CrazyflieBackend:
             try:
                 await asyncio.wait_for(self._connect_watched(link), cfg.connect_timeout_s)
                 self._up()
-                backoff = cfg.reconnect_min_s
+                up_at = time.monotonic()
                 reason = await self._watch(link)
+                if time.monotonic() - up_at >= _HEALTHY_S:
+                    # It worked for a while: the next loss starts the backoff afresh. (A
+                    # Crazyflie that refuses every session at once keeps backing off.)
+                    backoff = cfg.reconnect_min_s
             except TimeoutError:
                 reason = f"no connection within {cfg.connect_timeout_s:g} s"
             except _LinkLost as exc:
@@ -695,9 +703,10 @@ class CrazyflieBackend:
         health.detail = reason
         if was is not BackendState.DOWN:
             self._emit(StateChanged(BackendState.DOWN, reason))
-        for handle in self._pending.clear():
+        for handle in self._pending.fail_all():
             self._fail(handle, "backend-down")
         self._reassembler = self._new_reassembler()
+        self._clock.reset()  # a Crazyflie that comes back may have rebooted
 
     # ---------------------------------------------------------------- inputs (loop thread)
 

@@ -27,8 +27,9 @@ change, logged once, and the port is tried again only every ``reconnect_max_s``
 ``health.dropped`` by reason (``bad-crc``, ``bad-cobs``, ``truncated``, ...), and
 frames missing from the module's sequence numbers in ``dropped["seq-gap"]``.
 
-``radio_time`` extrapolates the module's clock from its last HEARTBEAT or TIME
-(good to the serial latency, ~1 ms, plus the drift of the host's clock since).
+``radio_time`` extrapolates the module's clock from its recent HEARTBEATs and TIME
+answers, the least delayed of them (good to the serial latency, ~1 ms, plus the drift
+of the host's clock since; :class:`~swarmd.backends.base.RadioClockEstimate`).
 """
 
 from __future__ import annotations
@@ -270,6 +271,8 @@ class SerialBackend:
         self._clock = RadioClockEstimate()
         self._last_heartbeat = 0.0
         self._radio_ok = True
+        #: The module's CONFIG_ACK (OK) of this session has arrived: its receiver is on.
+        self._receiving = False
         self._was_up = False
         self._waiting: tuple[sp.MsgType, int, asyncio.Future[sp.Frame]] | None = None
         self._task: asyncio.Task[None] | None = None
@@ -334,7 +337,7 @@ class SerialBackend:
         return handle
 
     def radio_time(self) -> int | None:
-        """The module's clock now, from its last HEARTBEAT or TIME (None when not UP)."""
+        """The module's clock now, from its recent HEARTBEATs and TIME (None when not UP)."""
         if self.health.state is not BackendState.UP:
             return None
         return self._clock.read(time.monotonic())
@@ -354,7 +357,7 @@ class SerialBackend:
         self._emit(TxDone(handle, None, status))
 
     def _fail_outstanding(self) -> None:
-        for handle in self._pending.clear():
+        for handle in self._pending.fail_all():
             self._fail(handle, "backend-down")
         while not self._txq.empty():
             self._fail(self._txq.get_nowait()[0], "backend-down")
@@ -392,6 +395,7 @@ class SerialBackend:
             up_before = self.health.state is BackendState.UP
             self._fail_outstanding()
             self.module = None
+            self._receiving = False
             self._clock.reset()
             self._set_state(BackendState.DOWN, outcome.detail)
             if outcome.fatal:
@@ -478,6 +482,7 @@ class SerialBackend:
                 f"speaks v{sp.VERSION} (update the module's firmware or swarmd)",
                 fatal=True,
             )
+        self.health.device = {}  # the module counts from HELLO: a new session, new counts
         frame = await self._request(link, self.config_message, sp.MsgType.CONFIG_ACK)
         if frame is None:
             raise _SessionEnd("no answer to CONFIG")
@@ -494,7 +499,6 @@ class SerialBackend:
                 fatal=True,
             )
         self.module = ack
-        self.health.device = {}  # the module counts from HELLO: a new session, new counts
         self._radio_ok = True  # configured: ready until a heartbeat says otherwise
         if ack.capabilities & sp.CAP_TIME:  # so that radio_time() is known once UP
             frame = await self._request(link, sp.TimeReq(), sp.MsgType.TIME)
@@ -588,6 +592,10 @@ class SerialBackend:
         ):
             if not waiting[2].done():
                 waiting[2].set_result(frame)
+            if isinstance(msg, sp.ConfigAck) and msg.status is sp.ConfigStatus.OK:
+                # Its receiver is on from now: RX frames may follow in this very read,
+                # before the session's set-up resumes.
+                self._receiving = True
             return
         if isinstance(msg, sp.Rx):
             self._on_rx(msg, arrival)
@@ -607,7 +615,7 @@ class SerialBackend:
         health = self.health
         # A configured module receives from its CONFIG_ACK on, a moment before the host,
         # asking for its clock still, reports UP: those frames are as good as any.
-        if health.state is not BackendState.UP and (self.module is None or not self._radio_ok):
+        if health.state is not BackendState.UP and not (self._receiving and self._radio_ok):
             health.drop("rx-while-down")
             return
         health.rx_frames += 1
@@ -649,7 +657,7 @@ class SerialBackend:
                 self._set_state(BackendState.UP, detail, reconnected=False)
             else:
                 self._set_state(BackendState.DOWN, "the module reports its radio not ready")
-                for handle in self._pending.clear():
+                for handle in self._pending.fail_all():
                     self._fail(handle, "backend-down")
 
     def _on_error(self, msg: sp.Error) -> None:

@@ -403,7 +403,7 @@ class ZenohMediumBackend:
             health.state = BackendState.DOWN
             health.detail = "world gone"
             self._emit(StateChanged(BackendState.DOWN, "world gone"))
-            for handle in self._pending.clear():
+            for handle in self._pending.fail_all():
                 self._fail(handle, "backend-down")
 
     def _on_air(

@@ -345,6 +345,8 @@ class Dw3000Emulator:
     def _forward_rx(self, event: RxFrame) -> None:
         """An RX to the host, or, when the line is full, one more overrun (docs/serial-protocol.md
         §3.7: counted, and one ERROR rx-overrun with the next heartbeat)."""
+        if self._master < 0 or self.faults.mute:
+            return  # unplugged, or hung: nothing runs to count it
         q = event.quality
         if self._send(sp.Rx(event.rx_ts, event.data, q.rx_power_dbm, q.fp_power_dbm)):
             self.counters.radio_rx += 1
@@ -384,6 +386,7 @@ class Dw3000Emulator:
         self._configured = False
         self._heartbeat_s = msg.heartbeat_ms / 1000
         self.counters = _Counters()
+        self._overrun_unreported = False
         self._send(sp.HelloAck(msg.nonce, sp.HelloStatus.OK, _CAPABILITIES, self.max_frame,
                                DEVICE_ID, FIRMWARE))  # fmt: skip
 
@@ -507,6 +510,7 @@ class Dw3000Emulator:
         """Back to waiting for HELLO (the receiver is off; the radio stays bridged)."""
         self._active = False
         self._configured = False
+        self._overrun_unreported = False
 
 
 # --- the command ------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from swarmd.backends.base import PendingTx, tx_lead_s
+from swarmd.backends.base import PendingTx, RadioClockEstimate, tx_lead_s
 from swarmd.sim.clock import TICKS_PER_S
 
 
@@ -38,14 +38,18 @@ def test_only_the_latest_timeouts_are_remembered() -> None:
     assert pending.settle(total - 1) == "tx-done-late"
 
 
-def test_clear_fails_everything_and_forgets_the_timeouts() -> None:
+def test_fail_all_fails_everything_and_a_late_confirmation_is_late() -> None:
     pending = PendingTx()
     pending.add(1, deadline=1.0)
     pending.add(2, deadline=5.0)
-    pending.expire(now=2.0)
-    assert pending.clear() == [2]
+    assert pending.expire(now=2.0) == [1]
+    assert pending.fail_all() == [2]  # the device went down
     assert len(pending) == 0 and pending.next_deadline() is None
-    assert pending.settle(1) == "unknown-handle"  # a new session: the old handles mean nothing
+    assert pending.settle(2) == "tx-done-late" and pending.settle(1) == "tx-done-late"
+    pending.add(3, deadline=9.0)
+    pending.fail_all()
+    pending.add(3, deadline=9.0)  # the handle number comes round again: pending, not late
+    assert pending.settle(3) is None
 
 
 def test_the_lead_of_a_delayed_tx_counts_across_the_clock_wrap() -> None:
@@ -54,3 +58,32 @@ def test_the_lead_of_a_delayed_tx_counts_across_the_clock_wrap() -> None:
     assert abs(tx_lead_s((now + 2 * TICKS_PER_S) % (1 << 40), now) - 2.0) < 1e-9
     assert tx_lead_s(now - TICKS_PER_S, now) == 0.0  # already due: no lead
     assert tx_lead_s(now, None) == 0.0 and tx_lead_s(now, None, unknown_s=8.6) == 8.6
+
+
+MS = TICKS_PER_S // 1000
+
+
+def test_the_clock_estimate_keeps_the_least_delayed_reading() -> None:
+    clock = RadioClockEstimate()
+    base = (1 << 40) - 500 * MS  # wraps half a second in
+    for i in range(10):  # readings every 100 ms, delayed 1 ms on the way
+        clock.add((base + i * 100 * MS) % (1 << 40), at=i * 0.1 + 0.001)
+    truth = (base + round(1.0005 * TICKS_PER_S)) % (1 << 40)
+    lag = ((truth - (clock.read(1.0005) or 0) + (1 << 39)) % (1 << 40)) - (1 << 39)
+    assert abs(lag - MS) < MS // 100  # 1 ms behind: the link delay
+    # One reading delayed 8 ms (behind a long frame on the line) changes nothing.
+    clock.add((base + 1000 * MS) % (1 << 40), at=1.008)
+    late = ((truth - (clock.read(1.0005) or 0) + (1 << 39)) % (1 << 40)) - (1 << 39)
+    assert abs(late - MS) < MS // 100
+
+
+def test_the_clock_estimate_follows_a_jump_either_way() -> None:
+    clock = RadioClockEstimate()
+    for i in range(5):
+        clock.add(10**12 + i * 100 * MS, at=i * 0.1)
+    clock.add(7 * MS, at=0.5)  # the radio reset: its clock starts again near 0
+    assert clock.read(0.6) == 107 * MS
+    clock.add(10**11, at=0.7)  # a jump forward (another world)
+    assert clock.read(0.8) == 10**11 + 100 * MS
+    clock.reset()
+    assert clock.read(0.9) is None

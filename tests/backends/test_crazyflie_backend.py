@@ -261,6 +261,7 @@ async def test_app_session_lost_under_a_live_link_is_noticed_and_reopened() -> N
         down = await next_event(backend.events, StateChanged)
         assert down.state is BackendState.DOWN and "session lost" in down.detail, down
         assert "heartbeat" in down.detail
+        assert backend.radio_time() is None  # no clock to plan a delayed TX on while down
         assert time.monotonic() - t0 < 2.0  # link_timeout_s is 0.6 s
         up = await next_event(backend.events, StateChanged, timeout=10.0)
         assert up.state is BackendState.UP and fake.session
@@ -284,6 +285,28 @@ async def test_not_ready_refusal_reopens_the_session_at_once() -> None:
         handle = backend.transmit(b"after")
         done = await next_event(backend.events, TxDone)
         assert done.handle == handle and done.status == "ok"
+
+
+async def test_an_app_that_refuses_every_session_is_retried_with_backoff() -> None:
+    # Onboard firmware answers HELLO but refuses every TX "not ready": each session ends at
+    # once. The backend must back off (0.1 s doubling to 0.4 s here), not spin at 0.1 s.
+    fake = FakeCrazyflie(LoopbackRadio(), address=3, port=0, onboard=True)
+    uri = await fake.start()
+    backend = CrazyflieBackend({"uri": uri, **FAST}, swarm="t", address=3)
+    try:
+        await backend.start()
+        delays = []
+        for _ in range(4):
+            await next_event(backend.events, StateChanged, timeout=10.0)  # UP
+            backend.transmit(b"refused")
+            down = await next_event(backend.events, StateChanged, timeout=10.0)
+            assert down.state is BackendState.DOWN and "not ready" in down.detail
+            await wait_for(lambda: "reconnecting in" in backend.health.detail, 2.0, "detail")
+            delays.append(float(backend.health.detail.rsplit("in ", 1)[1].split(" s")[0]))
+        assert delays == [0.1, 0.2, 0.4, 0.4], delays
+    finally:
+        await backend.close()
+        await fake.close()
 
 
 async def test_crazyflie_that_goes_away_and_comes_back() -> None:

@@ -15,6 +15,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -404,19 +405,23 @@ async def test_each_hello_starts_afresh_with_its_own_nonce_and_seq_0() -> None:
     assert len({f.msg.nonce for f in hellos if isinstance(f.msg, sp.Hello)}) == 3
 
 
-def test_frames_received_between_config_ack_and_up_are_kept() -> None:
-    """The module receives from its CONFIG_ACK on; the host reports UP after one more request."""
+async def test_frames_received_between_config_ack_and_up_are_kept() -> None:
+    """The module receives from its CONFIG_ACK on, even in the same read as the ACK; the host
+    reports UP after one more request."""
     backend = SerialBackend({"port": "/dev/null", **FAST}, swarm="t", address=3)
-    rx = sp.Rx(rx_ts=123, frame=b"early")
-    backend._on_rx(rx, 1.0)  # no session: nothing configured
+    link = SimpleNamespace(rx_seq=None)
+    rx = sp.Frame(sp.VERSION, 0, sp.Rx(rx_ts=123, frame=b"early"))
+    backend._on_frame(link, rx, 1.0)  # type: ignore[arg-type]  # no session: receiver off
     assert backend.health.dropped == {"rx-while-down": 1} and backend.events.empty()
-    backend.module = sp.HelloAck(1, sp.HelloStatus.OK, sp.CAP_TIME, 1012, 0xDECA0302, 0x100)
-    backend._radio_ok = True  # as after CONFIG_ACK
-    assert backend.health.state is BackendState.CONNECTING
-    backend._on_rx(rx, 1.0)
+    waiter: asyncio.Future[sp.Frame] = asyncio.get_running_loop().create_future()
+    backend._waiting = (sp.MsgType.CONFIG_ACK, 0, waiter)  # the session set-up awaits it
+    ack = sp.Frame(sp.VERSION, 1, sp.ConfigAck(sp.ConfigStatus.OK))
+    backend._on_frame(link, ack, 1.0)  # type: ignore[arg-type]
+    backend._on_frame(link, rx._replace(seq=2), 1.0)  # type: ignore[arg-type]  # same read
+    assert waiter.done() and backend.health.state is BackendState.CONNECTING
     assert backend.events.get_nowait() == RxFrame(b"early", 123, LinkQuality(None, None), 1.0)
     backend._radio_ok = False  # the module then reports its radio not ready
-    backend._on_rx(rx, 1.0)
+    backend._on_frame(link, rx._replace(seq=3), 1.0)  # type: ignore[arg-type]
     assert backend.health.dropped == {"rx-while-down": 2} and backend.health.rx_frames == 1
 
 
@@ -507,6 +512,14 @@ async def test_an_rx_burst_the_line_cannot_carry_is_counted_as_overruns(tmp_path
         got = sum(1 for e in r.events if isinstance(e, RxFrame))
         assert got <= c.radio_rx  # what did go out, less frames cut on a full line
         assert r.states() == [BackendState.UP]
+        # A new session starts its counts afresh, on both sides.
+        for i in range(burst):
+            r.radio.inject(i.to_bytes(2, "little") * 60)
+        r.emulator.reset()  # before the overruns are reported
+        await wait_for(lambda: r.backend.health.reconnects == 1, 5.0, "the new session")
+        await asyncio.sleep(0.6)  # a heartbeat of the new session
+        assert r.backend.health.device["rx_overruns"] == 0
+        assert "error:rx-overrun" not in r.backend.health.device
 
 
 async def test_truncated_frames_are_counted_and_the_stream_resyncs(tmp_path: Path) -> None:
