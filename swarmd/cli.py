@@ -129,7 +129,7 @@ def _add_ranging_options(p: argparse.ArgumentParser) -> None:
 
 def _ranging_config(args: argparse.Namespace) -> RangingConfig:
     from swarmd.mac.dstwr import Fidelity
-    from swarmd.mac.ranging import ProtocolName
+    from swarmd.mac.ranging import DEFAULT_TX_HISTORY, ProtocolName
     from swarmd.sim.scenario import RangingSection
 
     base = RangingSection() if args.scenario is None else _load_scenario(args.scenario).ranging
@@ -138,6 +138,7 @@ def _ranging_config(args: argparse.Namespace) -> RangingConfig:
         chosen["protocol"] = ProtocolName(args.protocol)
     if args.k is not None:
         chosen["k"] = args.k
+        chosen["tx_history"] = max(DEFAULT_TX_HISTORY, args.k)
     if args.fidelity is not None:
         chosen["fidelity"] = Fidelity(args.fidelity)
     if args.antenna_delay_correction is not None:
@@ -145,7 +146,8 @@ def _ranging_config(args: argparse.Namespace) -> RangingConfig:
     try:
         return replace(base.to_config(), **chosen)
     except ValueError as exc:
-        raise InputError(str(exc)) from exc
+        source = f"{args.scenario} with the flags" if args.scenario else "ranging flags"
+        raise InputError(f"{source}: {exc}") from exc
 
 
 def cmd_replay(args: argparse.Namespace, out: TextIO) -> int:
@@ -1122,6 +1124,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
     """The ``swarmd`` program (``argv`` None: the process's own arguments, and it exits next)."""
+    code = _run(argv, out)
+    if argv is None:
+        _quiet_teardown()
+    return code
+
+
+def _run(argv: Sequence[str] | None, out: TextIO | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace, TextIO], int] = args.func
@@ -1137,12 +1146,15 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
         return EXIT_OK
     except KeyboardInterrupt:
         return 130
-    finally:
-        if argv is None:
-            # The process exits next: a SIGTERM repeated during the interpreter's teardown
-            # (zenoh's threads, tens of ms) must not turn a clean exit into death by signal.
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _quiet_teardown() -> None:
+    """The work is done and the interpreter tears down (zenoh's threads, tens of ms): a
+    SIGTERM or SIGINT now (systemd or a user repeating the stop) must not turn a clean exit
+    into death by signal. Ignored, not handled: interpreter finalization resets Python-level
+    handlers to the default, which is death."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 if __name__ == "__main__":

@@ -246,12 +246,12 @@ async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = 
             )
             nodes.append(Node(config, session=session, backend=backend, outbox=outbox))
         waiting = {node.address for node in nodes}
+        shown = [""]  # the STATUS= line systemd shows
         if notifier.enabled:
             interval = notifier.watchdog_interval()
             loop = asyncio.get_running_loop()
             pinged = [0.0]
             shown_at = [0.0]
-            shown = [status_line(nodes)]
 
             def tick() -> None:
                 """Every deadline served: the watchdog, and STATUS= when the radios change."""
@@ -273,7 +273,9 @@ async def run_nodes(configs: Sequence[NodeConfig], stop: asyncio.Event | None = 
             def ready() -> None:
                 waiting.discard(address)
                 if not waiting:
-                    notifier.ready(status_line(nodes))
+                    line = status_line(nodes)
+                    notifier.ready(line)
+                    shown[0] = line
 
             return ready
 

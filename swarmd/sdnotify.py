@@ -46,7 +46,9 @@ class Notifier:
 
     def ready(self, status: str | None = None) -> bool:
         """Start-up finished: systemd starts dependent units and ``systemctl start`` returns."""
-        return self.notify(READY=1) if status is None else self.notify(READY=1, STATUS=status)
+        if status is None:
+            return self.notify(READY=1)
+        return self.notify(READY=1, STATUS=status.replace("\n", " "))
 
     def status(self, text: str) -> bool:
         """A one-line status shown by ``systemctl status``."""

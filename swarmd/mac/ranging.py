@@ -108,6 +108,10 @@ class AdaptivePeriod:
     smoothing: float = 0.3
 
 
+#: Own TX stamps a node remembers by default (at least the k a message carries).
+DEFAULT_TX_HISTORY: Final = 6
+
+
 @dataclass(frozen=True, slots=True)
 class RangingConfig:
     """Settings of one ranging node. Defaults follow the reference firmware (spec §2-§6)."""
@@ -123,7 +127,7 @@ class RangingConfig:
     #: A neighbour silent for this long is expired, s.
     hold_time_s: float = 3.0
     #: Own TX stamps remembered (the Tf buffer).
-    tx_history: int = 6
+    tx_history: int = DEFAULT_TX_HISTORY
     selection: Selection = Selection.ADDRESS
     #: Fire the TX event on every table, not only on those in the body units (spec D3).
     tx_event_all_tables: bool = False
@@ -152,7 +156,10 @@ class RangingConfig:
         if self.k is not None and not 1 <= self.k <= 15:
             raise ValueError(f"k must be 1..15, got {self.k}")
         if self.tx_history < self.carried_stamps:
-            raise ValueError("tx_history must hold at least k stamps")
+            raise ValueError(
+                f"tx_history ({self.tx_history}) must hold at least k = {self.carried_stamps} "
+                "stamps"
+            )
         if self.max_units < 0 or self.max_neighbors < 1:
             raise ValueError("max_units must be >= 0 and max_neighbors >= 1")
 

@@ -15,7 +15,13 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from swarmd.mac.dstwr import Fidelity
-from swarmd.mac.ranging import AdaptivePeriod, ProtocolName, RangingConfig, Selection
+from swarmd.mac.ranging import (
+    DEFAULT_TX_HISTORY,
+    AdaptivePeriod,
+    ProtocolName,
+    RangingConfig,
+    Selection,
+)
 from swarmd.mac.schedule import PeriodKind, PeriodModel
 from swarmd.mac.tdma import Contention, TdmaConfig
 from swarmd.sim import mobility as mob
@@ -50,6 +56,8 @@ class RangingSection(_Strict):
         return RangingConfig(
             protocol=protocol or self.protocol,
             k=self.k,
+            # The Tf buffer holds at least the k stamps a message carries.
+            tx_history=max(DEFAULT_TX_HISTORY, self.k or 0),
             fidelity=self.fidelity,
             max_units=self.max_units,
             max_neighbors=self.max_neighbors,

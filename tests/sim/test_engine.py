@@ -109,6 +109,7 @@ def test_replay_with_the_scenario_computes_the_simulations_distances(tmp_path: P
     # A flag still overrides the scenario: here the antenna-delay correction (7 ticks).
     corrected = replay("--scenario", str(scenario), "--antenna-delay-correction", "0")
     assert [d["tof_ticks"] + 7 for d in corrected] == [d["tof_ticks"] for d in carried]
+    assert len(replay("--scenario", str(scenario), "--k", "8")) > 100  # more than 6 stamps
 
 
 def test_receptions_are_processed_after_airtime_and_service() -> None:
