@@ -129,7 +129,7 @@ def _add_ranging_options(p: argparse.ArgumentParser) -> None:
 
 def _ranging_config(args: argparse.Namespace) -> RangingConfig:
     from swarmd.mac.dstwr import Fidelity
-    from swarmd.mac.ranging import DEFAULT_TX_HISTORY, ProtocolName
+    from swarmd.mac.ranging import ProtocolName
     from swarmd.sim.scenario import RangingSection
 
     base = RangingSection() if args.scenario is None else _load_scenario(args.scenario).ranging
@@ -138,7 +138,6 @@ def _ranging_config(args: argparse.Namespace) -> RangingConfig:
         chosen["protocol"] = ProtocolName(args.protocol)
     if args.k is not None:
         chosen["k"] = args.k
-        chosen["tx_history"] = max(DEFAULT_TX_HISTORY, args.k)
     if args.fidelity is not None:
         chosen["fidelity"] = Fidelity(args.fidelity)
     if args.antenna_delay_correction is not None:

@@ -42,7 +42,7 @@ class RadioClock:
         ticks &= TS_MASK
         if self._last is not None and ticks < self._last - _HALF_WRAP:
             self._base += TS_WRAP
-        if self._last is None or ((ticks - self._last + _HALF_WRAP) & TS_MASK) >= _HALF_WRAP:
+        if self._last is None or signed_delta(ticks, self._last) >= 0:
             self._last = ticks
         return self.seconds_of(ticks)
 

@@ -126,8 +126,8 @@ class RangingConfig:
     max_neighbors: int = 32
     #: A neighbour silent for this long is expired, s.
     hold_time_s: float = 3.0
-    #: Own TX stamps remembered (the Tf buffer).
-    tx_history: int = DEFAULT_TX_HISTORY
+    #: Own TX stamps remembered (the Tf buffer); None: DEFAULT_TX_HISTORY, or k if more.
+    tx_history: int | None = None
     selection: Selection = Selection.ADDRESS
     #: Fire the TX event on every table, not only on those in the body units (spec D3).
     tx_event_all_tables: bool = False
@@ -152,10 +152,17 @@ class RangingConfig:
             return self.k
         return 5 if self.protocol is ProtocolName.SRV2 else 1
 
+    @property
+    def history_size(self) -> int:
+        """Own TX stamps remembered: ``tx_history``, or at least the k a message carries."""
+        if self.tx_history is not None:
+            return self.tx_history
+        return max(DEFAULT_TX_HISTORY, self.carried_stamps)
+
     def __post_init__(self) -> None:
         if self.k is not None and not 1 <= self.k <= 15:
             raise ValueError(f"k must be 1..15, got {self.k}")
-        if self.tx_history < self.carried_stamps:
+        if self.history_size < self.carried_stamps:
             raise ValueError(
                 f"tx_history ({self.tx_history}) must hold at least k = {self.carried_stamps} "
                 "stamps"
@@ -241,7 +248,7 @@ class SwarmRanging:
         self._paper = config.protocol is ProtocolName.SRV1_PAPER
         self._tables: dict[int, NeighborTable] = {}
         self._addresses: list[int] = []  # sorted, for address-order selection
-        self._history = TxHistory(config.tx_history)
+        self._history = TxHistory(config.history_size)
         self._lookup_tx = self._history.lookup
         self._unwrap_seq = self._unwrap  # bound once: receive() passes it on every frame
         # A lower bound of the earliest table expiry: expiries only move later, and a new

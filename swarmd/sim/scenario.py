@@ -16,7 +16,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from swarmd.mac.dstwr import Fidelity
 from swarmd.mac.ranging import (
-    DEFAULT_TX_HISTORY,
     AdaptivePeriod,
     ProtocolName,
     RangingConfig,
@@ -56,8 +55,6 @@ class RangingSection(_Strict):
         return RangingConfig(
             protocol=protocol or self.protocol,
             k=self.k,
-            # The Tf buffer holds at least the k stamps a message carries.
-            tx_history=max(DEFAULT_TX_HISTORY, self.k or 0),
             fidelity=self.fidelity,
             max_units=self.max_units,
             max_neighbors=self.max_neighbors,
