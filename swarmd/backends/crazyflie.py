@@ -114,7 +114,6 @@ __all__ = ["CrazyflieBackend", "CrazyflieConfig", "SensorEvent"]
 
 log = logging.getLogger("swarmd.backends.crazyflie")
 
-_TS_MASK: Final = (1 << 40) - 1
 #: Int16 values per log block (26 bytes).
 _DISTANCES_PER_BLOCK: Final = 13
 _ODOMETRY_BLOCK: Final = "swarmd-odometry"

@@ -32,6 +32,7 @@ from enum import IntEnum
 from typing import Final
 
 from swarmd.backends.base import NeighborState, Odometry, OnboardDistance
+from swarmd.mac.dstwr import TS_MASK
 from swarmd.mac.message import SenderState
 
 __all__ = [
@@ -91,7 +92,6 @@ _LAST: Final = 0x80
 _RESERVED: Final = 0x40
 _INDEX: Final = 0x3F
 
-_TS_MASK: Final = (1 << 40) - 1
 #: Centi-dBm value meaning "not measured".
 _NO_POWER: Final = -32768
 
@@ -274,11 +274,11 @@ _RX = struct.Struct("<B5shh")
 
 
 def _u40(value: int) -> bytes:
-    return (value & _TS_MASK).to_bytes(5, "little")
+    return (value & TS_MASK).to_bytes(5, "little")
 
 
 def _check_ts(name: str, value: int) -> None:
-    if not 0 <= value <= _TS_MASK:
+    if not 0 <= value <= TS_MASK:
         raise ValueError(f"{name} must be a 40-bit value, got {value!r}")
 
 

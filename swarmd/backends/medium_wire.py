@@ -92,6 +92,8 @@ from collections.abc import Collection, Iterable, Iterator
 from operator import lt
 from typing import Final, NamedTuple
 
+from swarmd.mac.dstwr import TS_MASK
+
 __all__ = [
     "AIR_HEADER_SIZE",
     "DELIVERY_SIZE",
@@ -147,7 +149,6 @@ assert (TX_HEADER_SIZE, AIR_HEADER_SIZE, DELIVERY_SIZE) == (14, 20, 10)
 
 _FLAG_DELAYED: Final = 0x01
 _FLAG_SOFT: Final = 0x02
-_TS_MASK: Final = (1 << 40) - 1
 _U32: Final = 0xFFFF_FFFF
 _NO_POWER: Final = -0x8000
 _POWER_MIN: Final = -0x7FFF
@@ -271,7 +272,7 @@ def encode_tx(handle: int, frame: bytes, at_ts: int | None = None, *, soft: bool
             raise ValueError("a soft TX request needs an at_ts")
         flags, ts = 0, 0
     else:
-        if not 0 <= at_ts <= _TS_MASK:
+        if not 0 <= at_ts <= TS_MASK:
             raise ValueError(f"at_ts must be a 40-bit value, got {at_ts!r}")
         flags, ts = _FLAG_DELAYED | (_FLAG_SOFT if soft else 0), at_ts
     return _TX.pack(VERSION, TYPE_TX, flags, handle, ts & _U32, ts >> 32, len(frame)) + frame
@@ -303,7 +304,7 @@ def encode_air(
         if tx_ts is not None or frame or any(True for _ in deliveries):
             raise ValueError(f"a {status!r} air message carries no tx_ts, frame or deliveries")
         return _AIR.pack(VERSION, TYPE_AIR, src, code, handle, 0, 0, age, 0, 0)
-    if tx_ts is None or not 0 <= tx_ts <= _TS_MASK:
+    if tx_ts is None or not 0 <= tx_ts <= TS_MASK:
         raise ValueError(f"tx_ts must be a 40-bit value, got {tx_ts!r}")
     _check_frame(frame, 1)
     parts: list[bytes] = []
@@ -312,7 +313,7 @@ def encode_air(
     for addr, rx_ts, rx_power, fp_power in deliveries:
         if not last < addr <= 254 or addr == src:
             raise ValueError(f"delivery addresses must ascend within 1..254 without src: {addr}")
-        if not 0 <= rx_ts <= _TS_MASK:
+        if not 0 <= rx_ts <= TS_MASK:
             raise ValueError(f"rx_ts must be a 40-bit value, got {rx_ts!r}")
         last = addr
         parts.append(pack(addr, rx_ts & _U32, rx_ts >> 32, _power(rx_power), _power(fp_power)))

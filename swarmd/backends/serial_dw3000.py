@@ -61,13 +61,13 @@ from swarmd.backends.base import (
     tx_lead_s,
 )
 from swarmd.config import ConfigError
+from swarmd.mac.dstwr import TS_MASK
 from swarmd.sim.scenario import format_validation_error
 
 __all__ = ["RadioSettings", "SerialBackend", "SerialOptions", "config_message", "parse_options"]
 
 log = logging.getLogger("swarmd.backends.serial")
 
-_TS_MASK: Final = (1 << 40) - 1
 _U32: Final = 0xFFFF_FFFF
 #: MAC header (9 bytes) and FCS (2) the module adds around each frame.
 MAC_OVERHEAD: Final = 11
@@ -316,7 +316,7 @@ class SerialBackend:
             raise RuntimeError("backend not started or closed")
         if not 1 <= len(frame) <= sp.MAX_FRAME:
             raise ValueError(f"frame must be 1..{sp.MAX_FRAME} bytes, got {len(frame)}")
-        if at_ts is not None and not 0 <= at_ts <= _TS_MASK:
+        if at_ts is not None and not 0 <= at_ts <= TS_MASK:
             raise ValueError(f"at_ts must be a 40-bit value, got {at_ts!r}")
         handle = self._next_handle
         self._next_handle = handle % _U32 + 1

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import ClassVar, Final, NamedTuple, TypeAlias
 
+from swarmd.mac.dstwr import TS_MASK
+
 __all__ = [
     "CAP_DELAYED_TX",
     "CAP_DIAGNOSTICS",
@@ -79,7 +81,6 @@ VERSION: Final = 1
 #: Largest radio frame (MAC payload) a TX or RX carries; the module may accept fewer
 #: (HELLO_ACK ``max_frame``).
 MAX_FRAME: Final = 1023
-_TS_MASK: Final = (1 << 40) - 1
 _U16: Final = 0xFFFF
 _U32: Final = 0xFFFF_FFFF
 
@@ -434,7 +435,7 @@ class Tx:
         _check("handle", self.handle, 0, _U32)
         _check_frame(self.frame)
         at = 0 if self.at_ts is None else self.at_ts
-        _check("at_ts", at, 0, _TS_MASK)
+        _check("at_ts", at, 0, TS_MASK)
         flags = 0 if self.at_ts is None else 1
         return self._S.pack(self.handle, flags, at & _U32, at >> 32, len(self.frame)) + self.frame
 
@@ -471,7 +472,7 @@ class TxDoneMsg:
         if (self.tx_ts is None) != (self.status is not TxStatus.OK):
             raise ValueError("tx_ts is given exactly when the status is OK")
         ts = self.tx_ts or 0
-        _check("tx_ts", ts, 0, _TS_MASK)
+        _check("tx_ts", ts, 0, TS_MASK)
         return self._S.pack(self.handle, int(self.status), ts & _U32, ts >> 32)
 
     @classmethod
@@ -501,7 +502,7 @@ class Rx:
     _S: ClassVar[struct.Struct] = struct.Struct("<IBhhH")  # ts lo32, ts hi8, rx, fp, n
 
     def payload(self) -> bytes:
-        _check("rx_ts", self.rx_ts, 0, _TS_MASK)
+        _check("rx_ts", self.rx_ts, 0, TS_MASK)
         _check_frame(self.frame)
         ts = self.rx_ts
         head = self._S.pack(ts & _U32, ts >> 32, _power_cdbm(self.rx_power_dbm),
@@ -582,7 +583,7 @@ class Heartbeat:
 
     def payload(self) -> bytes:
         _check("flags", self.flags, 0, 0xFF)
-        _check("sys_time", self.sys_time, 0, _TS_MASK)
+        _check("sys_time", self.sys_time, 0, TS_MASK)
         counters = (
             self.uptime_ms, self.link_sent, self.link_received, self.link_errors,
             self.radio_tx, self.radio_rx, self.radio_rx_errors, self.rx_overruns,
@@ -625,7 +626,7 @@ class Time:
 
     def payload(self) -> bytes:
         st = self.sys_time or 0
-        _check("sys_time", st, 0, _TS_MASK)
+        _check("sys_time", st, 0, TS_MASK)
         return self._S.pack(0 if self.sys_time is None else 1, st & _U32, st >> 32)
 
     @classmethod

@@ -77,12 +77,11 @@ from swarmd.backends.medium_wire import (
     find_odometry,
     scan_bundle_for,
 )
+from swarmd.mac.dstwr import TS_MASK
 from swarmd.sim.clock import TICKS_PER_S
 
 __all__ = ["ZenohMediumBackend"]
 
-_TS_WRAP: Final = 1 << 40
-_TS_MASK: Final = _TS_WRAP - 1
 _U32: Final = 0xFFFF_FFFF
 
 #: Options of ``backends.zenoh`` in the node configuration, with their defaults.
@@ -348,7 +347,7 @@ class ZenohMediumBackend:
         if at_ts is None and self._lead_ticks:
             radio_now = self._clock.read(now)
             if radio_now is not None:  # before the first stamp: plainly immediate
-                at_ts, soft = (radio_now + self._lead_ticks) & _TS_MASK, True
+                at_ts, soft = (radio_now + self._lead_ticks) & TS_MASK, True
         # ValueError on a frame the medium cannot carry:
         payload = encode_tx(handle, frame, at_ts, soft=soft)
         self._next_handle = handle % _U32 + 1

@@ -61,6 +61,7 @@ from swarmd.backends.base import (
     TxDone,
     sensor_events,
 )
+from swarmd.mac.dstwr import TS_MASK
 from swarmd.mac.message import SenderState
 from swarmd.sim.clock import TICKS_PER_S
 
@@ -510,7 +511,7 @@ class FakeCrazyflie:
         ts = self.radio.radio_time()
         if ts is None:  # a radio that has not seen its clock yet: the fake's own
             ts = round((time.monotonic() - self._boot) * TICKS_PER_S)
-        return ts & ((1 << 40) - 1)
+        return ts & TS_MASK
 
     def _on_app_packet(self, packet: bytes) -> None:
         data = self._reassembler.feed(packet, time.monotonic())

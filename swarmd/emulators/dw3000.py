@@ -47,6 +47,7 @@ from swarmd.backends.base import (
     StateChanged,
     TxDone,
 )
+from swarmd.mac.dstwr import TS_MASK
 from swarmd.sim.clock import TICKS_PER_S
 
 __all__ = ["DEVICE_ID", "Dw3000Emulator", "Faults", "LoopbackRadio", "run_emulator"]
@@ -59,7 +60,6 @@ FIRMWARE: Final = 0x0100
 #: MAC payload bytes of a 1023-byte PSDU (9-byte MAC header, 2-byte FCS).
 MAX_FRAME: Final = 1023 - 11
 _STANDARD_PHR_FRAME: Final = 127 - 11
-_TS_MASK: Final = (1 << 40) - 1
 _U32: Final = 0xFFFF_FFFF
 #: The session ends after this many heartbeat intervals without a frame from the host.
 _HOST_SILENCE_INTERVALS: Final = 3
@@ -116,7 +116,7 @@ class LoopbackRadio:
         self.health.state = BackendState.DOWN
 
     def radio_time(self) -> int | None:
-        return (round(time.monotonic() * TICKS_PER_S) + self.offset_ticks) & _TS_MASK
+        return (round(time.monotonic() * TICKS_PER_S) + self.offset_ticks) & TS_MASK
 
     def transmit(self, frame: bytes, at_ts: int | None = None) -> int:
         handle = self._next_handle
@@ -124,7 +124,7 @@ class LoopbackRadio:
         self.health.tx_requested += 1
         now = self.radio_time()
         assert now is not None
-        past = None if at_ts is None else (now - at_ts) & _TS_MASK  # ≥ 2**39: in the future
+        past = None if at_ts is None else (now - at_ts) & TS_MASK  # ≥ 2**39: in the future
         if past is not None and TICKS_PER_S // 1000 < past < 1 << 39:
             self.events.put_nowait(TxDone(handle, None, "late"))
             return handle

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Final
 
+from swarmd.mac.dstwr import TS_MASK
 from swarmd.mac.message import BodyUnit, RangingMessage, SenderState, Stamp
 from swarmd.mac.wire import (
     DecodeError,
@@ -91,7 +92,6 @@ REASONS: Final = frozenset(
     }
 )
 
-_TS_MASK: Final = (1 << 40) - 1
 _F32_MAX: Final[float] = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
 _PACKET: Final = struct.Struct("<HHHH")
 _LENGTH_SHIFT: Final = 6
@@ -223,7 +223,7 @@ def encode(
     bits = 0
     for unit in units:
         addr, useq, ts = unit.addr, unit.seq, unit.rx_ts
-        if not (1 <= addr <= 254 and useq >= 0 and 0 <= ts <= _TS_MASK):
+        if not (1 <= addr <= 254 and useq >= 0 and 0 <= ts <= TS_MASK):
             raise _bad_unit(unit, set())
         bits |= 1 << (addr & 15)
         append(ts | addr << 40 | (useq & 0xFFFF) << 48)

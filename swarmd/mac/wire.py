@@ -34,6 +34,7 @@ from functools import cache
 from operator import lt
 from typing import Final, overload
 
+from swarmd.mac.dstwr import TS_MASK
 from swarmd.mac.message import (
     MAX_ADDRESS,
     MIN_ADDRESS,
@@ -102,7 +103,6 @@ AUTH_KEY_ID_SIZE: Final = 1
 AUTH_MAC_SIZE: Final = 8
 AUTH_BLOCK_SIZE: Final = _TLV_SIZE + AUTH_KEY_ID_SIZE + AUTH_MAC_SIZE
 
-_TS_MASK: Final = (1 << 40) - 1
 _SEQ16_MASK: Final = 0xFFFF
 
 #: Sender-state quantisation: 1 mm/s, 1 mrad/s, 1 mm.
@@ -288,7 +288,7 @@ def _state_fields(state: SenderState, scale: float) -> tuple[int, int, int, int]
 
 
 def _check_ts(ts: int, what: str) -> None:
-    if not 0 <= ts <= _TS_MASK:
+    if not 0 <= ts <= TS_MASK:
         raise ValueError(f"{what} {ts} is not a 40-bit timestamp")
 
 
@@ -298,7 +298,7 @@ def _bad_unit(unit: BodyUnit, seen: set[int]) -> ValueError:
         return ValueError(f"unit address {unit.addr} is not in {MIN_ADDRESS}..{MAX_ADDRESS}")
     if unit.seq < 0:
         return ValueError(f"unit seq {unit.seq} is negative")
-    if not 0 <= unit.rx_ts <= _TS_MASK:
+    if not 0 <= unit.rx_ts <= TS_MASK:
         return ValueError(f"RX timestamp {unit.rx_ts} is not a 40-bit timestamp")
     if unit.addr in seen:
         return ValueError(f"two body units for address {unit.addr}")
@@ -348,7 +348,7 @@ def encode(msg: RangingMessage) -> bytes:
     seen: set[int] = set()
     for unit in units:
         addr, useq, ts = unit.addr, unit.seq, unit.rx_ts
-        if not (1 <= addr <= 254 and useq >= 0 and 0 <= ts <= _TS_MASK) or addr in seen:
+        if not (1 <= addr <= 254 and useq >= 0 and 0 <= ts <= TS_MASK) or addr in seen:
             raise _bad_unit(unit, seen)
         seen.add(addr)
         append(addr | (useq & 0xFFFF) << 8 | ts << 24)
