@@ -23,6 +23,10 @@ from typing import NamedTuple
 #: Addresses 0 and 255 are reserved (null and broadcast).
 MIN_ADDRESS = 1
 MAX_ADDRESS = 254
+#: How many messages back a carried TX stamp may be (swarmd's wire format carries the
+#: distance in 8 bits). An older stamp is left out: after 255 messages without a TX
+#: report no neighbour still holds a reception it would pair with.
+MAX_STAMP_AGE = 255
 
 
 class Stamp(NamedTuple):

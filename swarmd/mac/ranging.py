@@ -37,6 +37,7 @@ from swarmd.mac.events import (
 )
 from swarmd.mac.message import (
     MAX_ADDRESS,
+    MAX_STAMP_AGE,
     MIN_ADDRESS,
     BodyUnit,
     RangingMessage,
@@ -205,10 +206,12 @@ class TxHistory:
     def lookup(self, seq: int) -> Stamp | None:
         return self._by_seq.get(seq)
 
-    def newest(self, k: int) -> tuple[Stamp, ...]:
+    def newest(self, k: int, oldest_seq: int = 1) -> tuple[Stamp, ...]:
+        """The ``k`` newest stamps, newest first, of messages from ``oldest_seq`` on."""
         order = self._order
         n = len(order)
-        return tuple(order[i] for i in range(n - 1, max(n - k, 0) - 1, -1))
+        newest = (order[i] for i in range(n - 1, max(n - k, 0) - 1, -1))
+        return tuple(stamp for stamp in newest if stamp.seq >= oldest_seq)
 
 
 @dataclass(slots=True)
@@ -340,12 +343,12 @@ class SwarmRanging:
             reported = {u.addr for u in units}
             for table in tables.values():
                 if table.peer not in reported:
-                    table.on_tx(now)
+                    table.on_tx_event()  # the state only: tn stays, so it is still urgent
         self.counters.sent += 1
         return RangingMessage(
             src=self.address,
             seq=seq,
-            tx_stamps=self._history.newest(self._k),
+            tx_stamps=self._history.newest(self._k, oldest_seq=seq - MAX_STAMP_AGE),
             units=tuple(units),
             state=state,
             tdma=tdma,
@@ -503,5 +506,10 @@ class SwarmRanging:
         table.period = min(max(period, adaptive.min_s), adaptive.max_s)
 
 
-def _urgency(table: NeighborTable) -> tuple[float, int]:
-    return (table.tn, table.peer)
+def _urgency(table: NeighborTable) -> tuple[float, int, int]:
+    """Bus boarding's order: the next expected delivery, then the fewest reports so far.
+
+    Equal periods give equal ``tn`` to every table reported together; the report
+    count then takes the peers in turn where the address would favour low ones.
+    """
+    return (table.tn, table.reports, table.peer)

@@ -41,10 +41,18 @@ class PaperSrv1Table(NeighborTable):
         """GenerateS: report the latest reception only if it came after our last TX."""
         return self.latest_unit if self.fresh else None
 
+    def on_tx(self, now: float) -> None:
+        """Our message reports the latest reception: a later one waits for the next message.
+
+        Cleared here, at the message's making, not at its TX report: a reception
+        between the two (the daemon's TX lead is 5 ms) is in neither message otherwise.
+        """
+        super().on_tx(now)
+        self.fresh = False
+
     def on_tx_done(self, stamp: Stamp) -> None:
         """UpdateTX-S (Procedure 2): every table's Tf becomes our last TX."""
         self.tf = stamp
-        self.fresh = False
 
     def on_message(
         self,

@@ -16,8 +16,9 @@ collects the six timestamps of a DS-TWR exchange without ever addressing Y:
 
 The table is driven by exactly three inputs, each taking ``now``:
 
-* :meth:`RangingTable.on_tx` -- our message was built and this neighbour was
-  included in it (the TX event of spec §4, fired at build time);
+* :meth:`RangingTable.on_tx_event` -- our message was built and this neighbour
+  was included in it (the TX event of spec §4, fired at build time; with spec D3's
+  option by every message);
 * :meth:`RangingTable.on_message` -- a message of Y was received: pre-processing
   P2-P5 of spec §4 turns it into the RX (a new valid report of one of our
   messages) or RX_NO event;
@@ -137,6 +138,7 @@ class NeighborTable:
         "period",
         "ranged",
         "received",
+        "reports",
         "tn",
     )
 
@@ -156,6 +158,8 @@ class NeighborTable:
         #: Messages received from this neighbour and distances computed (node bookkeeping).
         self.received = 0
         self.ranged = 0
+        #: Our messages that carried a report for this neighbour (bus boarding's tie-break).
+        self.reports = 0
         #: Our clock's rate over the neighbour's, from the latest exchange (clock check).
         self.clock_ratio: float | None = None
         #: The span (our ticks) that ratio was measured over: its error is about the
@@ -174,6 +178,11 @@ class NeighborTable:
         """Our message carrying this neighbour's body unit is being sent."""
         self.tn = now + self.period
         self.last_send_time = now
+        self.reports += 1
+        self.on_tx_event()
+
+    def on_tx_event(self) -> None:
+        """Our message is being sent, with or without this neighbour's unit (spec D3)."""
 
     def on_tx_done(self, stamp: Stamp) -> None:
         """Our TX time is known (``stamp``); SRv2 keeps it in the node's Tf buffer instead."""
@@ -277,13 +286,12 @@ class RangingTable(NeighborTable):
 
     # -- inputs --------------------------------------------------------------------------
 
-    def on_tx(self, now: float) -> None:
-        """Our message carrying this neighbour's body unit is being sent (spec §4 TX step 2).
+    def on_tx_event(self) -> None:
+        """The TX event of spec §4 (TX step 2), fired by every message that reports us.
 
-        TX cells carry no action (checked when the table is compiled), only a state change.
+        TX cells carry no action (checked when the table is compiled), only a state
+        change. With ``tx_event_all_tables`` (D3) every message fires it, reported or not.
         """
-        self.tn = now + self.period
-        self.last_send_time = now
         self.state = self._transitions[self.state][TX][1]
 
     def on_message(

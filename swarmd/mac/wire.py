@@ -37,6 +37,7 @@ from typing import Final, overload
 from swarmd.mac.dstwr import TS_MASK
 from swarmd.mac.message import (
     MAX_ADDRESS,
+    MAX_STAMP_AGE,
     MIN_ADDRESS,
     BodyUnit,
     Extension,
@@ -87,7 +88,7 @@ MAX_TX_STAMPS: Final = 15
 MAX_UNITS: Final = 255
 MAX_BLOCKS: Final = 15
 MAX_SEQ: Final = 0xFFFF_FFFF
-MAX_SEQ_BACK: Final = 255
+MAX_SEQ_BACK: Final = MAX_STAMP_AGE
 
 #: Known block types. Types 0x80..0xFF are optional (kept as Extension), others are critical.
 BLOCK_STATE: Final = 0x01

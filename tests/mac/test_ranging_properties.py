@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from swarmd.mac.dstwr import METRES_PER_TICK
 from swarmd.mac.events import RangingKind
+from swarmd.mac.message import RangingMessage
 from swarmd.mac.ranging import ProtocolName, RangingConfig, Selection, SwarmRanging
 from tests.mac.harness import Swarm
 
@@ -155,6 +156,47 @@ def test_neighbours_beyond_the_unit_limit_are_counted_and_bus_boarding_takes_tur
         assert all(r == {2, 3, 4} for r in reported)
     else:
         assert set().union(*reported) == {2, 3, 4, 5, 6}
+
+
+@pytest.mark.parametrize("all_tables", [False, True])
+def test_bus_boarding_shares_the_units_evenly_among_peers_of_equal_period(all_tables: bool) -> None:
+    """30 peers at one period, 24 units: every peer is reported in 4 of 5 messages.
+
+    Equal periods tie every table reported together; the address used to break the
+    tie (peers 2-19 were in every message, the rest took turns), and spec D3's
+    option used to push the left-out tables' next delivery back as if reported.
+    """
+    config = RangingConfig(selection=Selection.BUS_BOARDING, tx_event_all_tables=all_tables)
+    core = SwarmRanging(1, config)
+    peers = range(2, 32)
+    seqs = dict.fromkeys(peers, 0)
+    reports = dict.fromkeys(peers, 0)
+    now = 0.0
+    for _ in range(50):
+        for peer in peers:
+            now += 0.2 / 31
+            seqs[peer] += 1
+            core.receive(RangingMessage(src=peer, seq=seqs[peer]), round(now * 1e9), now)
+        now += 0.2 / 31
+        msg = core.build_message(now)
+        core.tx_done(msg.seq, round(now * 1e9), now)
+        for unit in msg.units:
+            reports[unit.addr] += 1
+    assert sum(reports.values()) == 50 * 24
+    assert min(reports.values()) >= 39 and max(reports.values()) <= 41  # fair share: 40
+
+
+def test_srv1_paper_reports_a_reception_between_its_message_and_the_tx_report() -> None:
+    """A message heard after ours was made, before its TX report came, is in our next one."""
+    core = SwarmRanging(1, RangingConfig(protocol=ProtocolName.SRV1_PAPER))
+    core.receive(RangingMessage(src=2, seq=1), 100, 0.0)
+    first = core.build_message(0.010)
+    assert [(u.addr, u.seq) for u in first.units] == [(2, 1)]
+    core.receive(RangingMessage(src=2, seq=2), 200, 0.012)  # within the daemon's 5 ms TX lead
+    core.tx_done(first.seq, 150, 0.015)
+    second = core.build_message(0.060)
+    assert [(u.addr, u.seq) for u in second.units] == [(2, 2)]
+    assert core.build_message(0.110).units == ()  # nothing heard since: nothing reported
 
 
 def test_a_swarm_chooses_bus_boarding_once_its_peers_outnumber_the_units() -> None:

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from swarmd.mac import wire
 from swarmd.mac.dstwr import TS_MASK
 from swarmd.mac.events import DistanceMeasured, NeighborReset
-from swarmd.mac.message import RangingMessage
+from swarmd.mac.message import MAX_STAMP_AGE, RangingMessage
 from swarmd.mac.ranging import REORDER_WINDOW, SwarmRanging
 
 TOF = 640  # ticks, about 3 m
@@ -92,3 +93,31 @@ def test_a_spoofed_low_sequence_number_no_longer_wipes_a_young_neighbour() -> No
     events = pair.a.events()
     assert not [e for e in events if isinstance(e, NeighborReset)]
     assert sum(isinstance(e, DistanceMeasured) for e in events) >= 45
+
+
+def test_after_255_messages_without_a_tx_report_the_message_still_encodes() -> None:
+    """A stamp more than 255 messages old is left out: the wire cannot carry it."""
+    pair = Pair()
+    pair.exchange(5)
+    for _ in range(MAX_STAMP_AGE):  # a radio that refuses every TX (busy, late, lost)
+        pair.t += 0.05
+        pair.b.build_message(pair.t)
+    msg = pair.b.build_message(pair.t + 0.05)
+    assert msg.tx_stamps == ()
+    assert wire.decode(wire.encode(msg)).seq == msg.seq
+    pair.b.tx_done(msg.seq, pair.clock & TS_MASK, pair.t)
+    pair.t += 0.05
+    fresh = pair.b.build_message(pair.t)
+    assert [s.seq for s in fresh.tx_stamps] == [msg.seq]  # a TX report again: carried again
+    assert wire.decode(wire.encode(fresh)).tx_stamps == fresh.tx_stamps
+
+
+def test_stamps_within_255_messages_are_still_carried() -> None:
+    pair = Pair()
+    pair.send(pair.b)
+    for _ in range(MAX_STAMP_AGE - 1):
+        pair.t += 0.05
+        pair.b.build_message(pair.t)
+    last = pair.b.build_message(pair.t + 0.05)
+    assert [last.seq - s.seq for s in last.tx_stamps] == [MAX_STAMP_AGE]
+    wire.encode(last)
