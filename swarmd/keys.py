@@ -1,4 +1,4 @@
-"""Swarm key files and the persistent frame counter (the I/O around :mod:`swarmd.mac.auth`).
+"""Swarm key files and the persistent frame counters (the I/O around :mod:`swarmd.mac.auth`).
 
 A key file is TOML, one ``[[key]]`` table per key, readable by the swarmd user only::
 
@@ -10,18 +10,21 @@ A key file is TOML, one ``[[key]]`` table per key, readable by the swarmd user o
 
 Rotation: add the next key with a ``not_before`` some time before the old key's
 ``not_after``, distribute the file, restart (or reload) the nodes; during the
-overlap every node sends with the new key and accepts both.
+overlap every node sends with the new key (from a minute in) and accepts both.
 
 The frame counter is the message sequence number. A receiver's replay window
 refuses counters it has seen, so a restarted node must continue where it left
 off: :class:`CounterStore` persists a reservation ahead of the counter (as
 802.15.4 implementations do) so that a crash never reuses a value, at the cost
-of skipping at most one reservation block.
+of skipping at most one reservation block. A restarted receiver must not take a
+recording for fresh frames either: :class:`HeardCounters` persists the newest
+counter heard from each sender, the floors of the next start's window.
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import json
 import os
 import secrets
 import tempfile
@@ -120,11 +123,52 @@ class CounterStore:
             self._reserve(seq + self.block)
 
     def _reserve(self, value: int) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=".counter-")
-        with os.fdopen(fd, "w") as out:
-            out.write(f"{value}\n")
-            out.flush()
-            os.fsync(out.fileno())
-        os.replace(tmp, self.path)
+        _replace_file(self.path, f"{value}\n")
         self._reserved = value
+
+
+class HeardCounters:
+    """Each sender's newest frame counter heard, kept across the receiver's restarts.
+
+    Loaded into :class:`~swarmd.mac.auth.Verifier` as its floors, so that a
+    recording of genuine frames is not accepted after a restart. Saved now and then
+    (a crash forgets what was heard since the last save) and at a clean stop.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._saved: dict[int, int] = {}
+
+    @staticmethod
+    def beside(counter_file: Path) -> Path:
+        """Where the node keeps them: next to its own counter, ``<counter_file>.heard``."""
+        return counter_file.with_name(counter_file.name + ".heard")
+
+    def load(self) -> dict[int, int]:
+        try:
+            text = self.path.read_text()
+        except FileNotFoundError:
+            return {}
+        try:
+            heard = {int(src): int(seq) for src, seq in json.loads(text or "{}").items()}
+        except (ValueError, AttributeError):
+            raise KeyFileError(f"{self.path}: not a table of heard counters") from None
+        self._saved = heard
+        return dict(heard)
+
+    def save(self, heard: dict[int, int]) -> None:
+        """Write ``heard`` if it changed since the last save (one fsync)."""
+        if heard != self._saved:
+            _replace_file(self.path, json.dumps({str(k): v for k, v in sorted(heard.items())}))
+            self._saved = dict(heard)
+
+
+def _replace_file(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically and durably (a crash leaves the old or the new)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}-")
+    with os.fdopen(fd, "w") as out:
+        out.write(text)
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(tmp, path)

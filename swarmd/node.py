@@ -74,7 +74,7 @@ from swarmd.backends.base import (
     takes_soft_delayed_tx,
 )
 from swarmd.config import NodeConfig
-from swarmd.keys import CounterStore, load_keyring
+from swarmd.keys import CounterStore, HeardCounters, load_keyring
 from swarmd.mac import wire
 from swarmd.mac.auth import AuthError, Keyring, Verifier, seal
 from swarmd.mac.dstwr import TS_MASK, signed_delta
@@ -96,6 +96,8 @@ TX_LEAD_S: Final = 0.005
 _EARLY_S: Final = 1e-6
 #: Longest the node's timer sleeps, s (the systemd watchdog wants a ping every 5 s).
 _ALIVE_S: Final = 1.0
+#: How often the senders' newest frame counters are saved (a crash forgets at most this).
+_HEARD_SAVE_S: Final = 10.0
 _LATE_TICKS: Final = round(LATE_TX_S * TICKS_PER_S)
 #: A delayed TX is "at its time" when on air within this of the instant asked for: the
 #: DW3000 schedules in units of 512 ticks (8 ns), ignoring the low 9 bits of the time.
@@ -276,11 +278,15 @@ class Node:
         self._keyring: Keyring | None = None
         self._verifier: Verifier | None = None
         self._counter: CounterStore | None = None
+        #: The senders' newest counters, saved every _HEARD_SAVE_S and at stop.
+        self._heard: HeardCounters | None = None
+        self._next_heard_save = 0.0
         self._next_seq: int | None = None
         auth = config.auth
         if auth.enabled and auth.key_file is not None and auth.counter_file is not None:
             self._keyring = load_keyring(auth.key_file, config.swarm)
-            self._verifier = Verifier(self._keyring)
+            self._heard = HeardCounters(HeardCounters.beside(auth.counter_file))
+            self._verifier = Verifier(self._keyring, floors=self._heard.load())
             self._counter = CounterStore(auth.counter_file)
             self._next_seq = self._counter.start()
         #: Backend handle -> (message seq, the at_ts asked for, or None: immediate).
@@ -370,6 +376,12 @@ class Node:
             self._publish_periodic(loop.time())
             self._shutdown_declarations()
             await self.backend.close()
+            self._save_heard()
+
+    def _save_heard(self) -> None:
+        """Persist the senders' newest counters (a restart then refuses their recordings)."""
+        if self._heard is not None and self._verifier is not None:
+            self._heard.save(self._verifier.newest())
 
     def _shutdown_declarations(self) -> None:
         if self._queryable is not None:
@@ -476,6 +488,9 @@ class Node:
                 if self._next_publish < now:
                     self._next_publish = now + self.config.publish.interval_s
             self._next_alive = now + _ALIVE_S
+            if now >= self._next_heard_save:
+                self._save_heard()
+                self._next_heard_save = now + _HEARD_SAVE_S
             if self.on_tick is not None:
                 self.on_tick()
         except Exception as exc:  # a bug: stop the node (as an exception in a task would)

@@ -51,7 +51,7 @@ class Swarm:
             )
         )
 
-    def node(self, addr: int, keys: Path) -> None:
+    def node(self, addr: int, keys: Path) -> subprocess.Popen[bytes]:
         env = {
             "SWARMD_AUTH__ENABLED": "true",
             "SWARMD_AUTH__KEY_FILE": str(keys),
@@ -59,6 +59,7 @@ class Swarm:
         }
         self.spawn("run", "--address", str(addr), "--swarm", SWARM, "--connect", self.endpoint,
                    env=env)  # fmt: skip
+        return self.procs[-1]
 
     def on_sample(self, sample: Any) -> None:
         leaf = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -72,6 +73,12 @@ class Swarm:
                 self.health[p["node"]] = p
             else:  # the medium's air bundles: keep node 1's frames
                 self.frames += [m.frame for m in decode_bundle(payload) if m.src == 1]
+
+    def replay(self, frames: list[bytes]) -> None:
+        """Transmit ``frames`` again from another radio (address 9)."""
+        for i, frame in enumerate(frames):
+            self.session.put(f"swarmd/{SWARM}/world/medium/tx/9", encode_tx(i + 1, frame))
+            time.sleep(0.01)
 
     def dropped(self, addr: int) -> dict[str, int]:
         with self.lock:
@@ -118,9 +125,7 @@ def test_only_key_holders_range_and_replays_are_refused(swarm: Swarm) -> None:
     with swarm.lock:
         captured = list(swarm.frames[-20:])
     assert captured
-    for i, frame in enumerate(captured):
-        swarm.session.put(f"swarmd/{SWARM}/world/medium/tx/9", encode_tx(i + 1, frame))
-        time.sleep(0.01)
+    swarm.replay(captured)
     assert wait(lambda: swarm.dropped(2).get("auth-replay", 0) >= len(captured) // 2, 10), (
         swarm.dropped(2)
     )
@@ -131,3 +136,28 @@ def test_only_key_holders_range_and_replays_are_refused(swarm: Swarm) -> None:
     assert not {p for p in ranges if 3 in p}, ranges
     for h in health.values():  # every frame processed or dropped with a reason
         assert h["frames_received"] == h["frames_processed"] + sum(h["dropped"].values()), h
+
+
+def test_a_restarted_node_refuses_frames_it_heard_before_its_restart(swarm: Swarm) -> None:
+    """Node 2 restarts; node 1's frames recorded just before are replayed at once.
+
+    They are within the replay window of node 1's live counter, so only the counters
+    node 2 saved at its stop (``<counter_file>.heard``) tell them from fresh ones.
+    """
+    assert wait(lambda: {(1, 2), (2, 1)} <= swarm.ranges, 30), swarm.ranges
+    node2 = swarm.procs[-2]
+    with swarm.lock:
+        captured = list(swarm.frames[-10:])
+    time.sleep(0.2)  # node 2 hears the last of them
+    node2.terminate()
+    node2.wait(timeout=10)
+    with swarm.lock:
+        swarm.health.pop(2, None)
+    heard = json.loads((swarm.dir / "node2.counter.heard").read_text())
+    assert heard["1"] >= max(int.from_bytes(f[3:7], "little") for f in captured)
+    swarm.node(2, swarm.dir / "swarm.keys")
+    assert wait(lambda: 2 in swarm.health, 15)
+    swarm.replay(captured)
+    assert wait(lambda: swarm.dropped(2).get("auth-replay", 0) >= len(captured) // 2, 10), (
+        swarm.dropped(2)
+    )

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from swarmd.keys import CounterStore, KeyFileError, load_keyring, new_key_entry
+from swarmd.keys import CounterStore, HeardCounters, KeyFileError, load_keyring, new_key_entry
 from swarmd.mac import wire
 from swarmd.mac.auth import AuthError, Verifier, seal
 from swarmd.mac.message import RangingMessage
@@ -18,7 +18,7 @@ def test_generated_key_file_loads_and_seals(tmp_path: Path) -> None:
     path.write_text(new_key_entry(1) + "\n" + new_key_entry(2, not_before=2e9, days=30))
     keys = load_keyring(path, "alpha")
     assert keys.sending_key(1.9e9).key_id == 1
-    assert keys.sending_key(2e9 + 10).key_id == 2
+    assert keys.sending_key(2e9 + 60).key_id == 2
     entry = tomllib.loads(new_key_entry(7, not_before=2e9, days=1))["key"][0]
     assert len(bytes.fromhex(entry["secret"])) == 32
     assert entry["not_after"].timestamp() - entry["not_before"].timestamp() == 86400
@@ -87,3 +87,23 @@ def test_keygen_prints_a_loadable_key(tmp_path: Path, capsys: pytest.CaptureFixt
     assert keys.sending_key(1798761600.0 + 3600).key_id == 4  # 2027-01-01T01:00Z
     assert main(["keygen", "--not-before", "2027-01-01"]) == 2
     assert "time zone" in capsys.readouterr().err
+
+
+def test_heard_counters_survive_a_restart_and_are_written_only_when_changed(
+    tmp_path: Path,
+) -> None:
+    path = HeardCounters.beside(tmp_path / "node.counter")
+    assert path == tmp_path / "node.counter.heard"
+    store = HeardCounters(path)
+    assert store.load() == {}  # first start
+    store.save({3: 149, 4: 7})
+    written = path.stat().st_mtime_ns
+    path.touch()
+    touched = path.stat().st_mtime_ns
+    store.save({3: 149, 4: 7})  # unchanged: no write
+    assert path.stat().st_mtime_ns == touched != 0 and written <= touched
+    assert HeardCounters(path).load() == {3: 149, 4: 7}
+    path.write_text("[1, 2]")
+    with pytest.raises(KeyFileError) as err:
+        HeardCounters(path).load()
+    assert "not a table of heard counters" in str(err.value) and "\n" not in str(err.value)

@@ -16,7 +16,8 @@ counter, a 64-bit MIC), adapted to swarmd's broadcast ranging frames:
 :func:`seal` appends the block to an encoded frame; :class:`Verifier` checks it,
 enforces the replay window and returns the inner frame for the normal decoder.
 Keys rotate with an overlap: a :class:`Keyring` holds every key with its validity
-window; senders use the newest valid key, receivers accept any valid one.
+window; senders use the newest valid key (a minute after it became valid, for
+receivers whose clocks are behind), receivers accept any valid one.
 
 A MAC stops outsiders from injecting or altering frames and from replaying old
 ones. It cannot stop a distance-shortening attack on the physical layer (an
@@ -32,7 +33,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Final
 
@@ -44,6 +45,10 @@ _SEQ_AT: Final = 3
 _COUNTS_AT: Final = 7
 #: Sequence numbers a receiver still accepts below the newest it has seen (out-of-order delivery).
 REPLAY_WINDOW: Final = 64
+
+#: How long after a new key becomes valid senders still use the older one, s: receivers'
+#: wall clocks may be this far behind the sender's across a rotation.
+ROTATION_GRACE_S: Final = 60.0
 
 #: Every reason :class:`Verifier` rejects a frame for (for pre-registering counters).
 REASONS: Final = frozenset(
@@ -97,11 +102,16 @@ class Keyring:
         self._person = hashlib.blake2s(swarm.encode(), digest_size=8).digest()
 
     def sending_key(self, now: float) -> Key:
-        """The newest key valid at ``now`` (the one that became valid last)."""
+        """The newest key valid at ``now``, once it has been for :data:`ROTATION_GRACE_S`.
+
+        Until then the older key still sends (while it is valid): a receiver whose
+        clock is behind ours does not know the new key yet.
+        """
         valid = [k for k in self._keys.values() if k.valid_at(now)]
         if not valid:
             raise AuthError("auth-expired-key", "no key is valid now")
-        return max(valid, key=lambda k: (k.not_before, k.key_id))
+        settled = [k for k in valid if k.not_before + ROTATION_GRACE_S <= now]
+        return max(settled or valid, key=lambda k: (k.not_before, k.key_id))
 
     def get(self, key_id: int) -> Key | None:
         return self._keys.get(key_id)
@@ -134,14 +144,25 @@ class Verifier:
     counter is newer than any seen from that sender, or within
     :data:`REPLAY_WINDOW` below the newest and not seen yet. A sender that
     restarts must therefore continue its counter (the node persists it).
+
+    A receiver that restarts would accept any recorded frame as a sender's
+    first; ``floors`` (per sender, the newest counter heard before the restart:
+    :meth:`newest` saved and loaded again) refuses every counter up to them.
     """
 
-    def __init__(self, keyring: Keyring, window: int = REPLAY_WINDOW) -> None:
+    def __init__(
+        self, keyring: Keyring, window: int = REPLAY_WINDOW, floors: Mapping[int, int] | None = None
+    ) -> None:
         self.keyring = keyring
         self.window = window
         #: Per sender: newest counter accepted, and a bitmap of the window below it.
         self._newest: dict[int, int] = {}
         self._seen: dict[int, int] = {}
+        self._floors = dict(floors or {})
+
+    def newest(self) -> dict[int, int]:
+        """Per sender, the newest counter accepted (or its floor, if none since): to persist."""
+        return self._floors | self._newest
 
     def open(self, frame: bytes, now: float) -> bytes:
         """The inner frame (authentication block removed) of a genuine, fresh frame.
@@ -171,6 +192,8 @@ class Verifier:
         return bytes(inner)
 
     def _accept(self, src: int, seq: int) -> None:
+        if seq <= self._floors.get(src, 0):  # heard, or maybe heard, before a restart
+            raise AuthError("auth-replay", f"seq {seq} from {src}, heard up to {self._floors[src]}")
         newest = self._newest.get(src)
         if newest is None or seq > newest:
             shift = self.window if newest is None else seq - newest

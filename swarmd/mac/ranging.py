@@ -50,8 +50,10 @@ from swarmd.mac.srv2 import Mode, NeighborTable, RangingTable, TableOptions
 
 #: How far a neighbour's sequence number may step back and still be a late frame (the
 #: medium reordered it; the authentication window accepts 64) rather than a restart,
-#: which begins again at 1. A restart within the first 64 frames goes unseen until the
-#: old table expires.
+#: which begins again at 1. A neighbour that restarts within its first 64 frames is
+#: dropped as late until its new numbers pass the old ones (or the old table expires,
+#: the late frames do not refresh it); the old table then goes on, and its sequence
+#: checks keep the two lives' timestamps from making a distance (about 2 s lost).
 REORDER_WINDOW: Final = 64
 
 

@@ -99,7 +99,7 @@ _OPTIONAL_MIN: Final = 0x80
 _TLV_SIZE: Final = 2
 #: Sender state block: vx, vy (i16 mm/s), yaw rate (i16 mrad/s), height (u16 mm).
 STATE_BLOCK_SIZE: Final = _TLV_SIZE + 8
-#: Reserved authentication block (a later feature): u8 key id + 8-byte truncated MAC.
+#: Authentication block (:mod:`swarmd.mac.auth`): u8 key id + 8-byte truncated MAC.
 AUTH_KEY_ID_SIZE: Final = 1
 AUTH_MAC_SIZE: Final = 8
 AUTH_BLOCK_SIZE: Final = _TLV_SIZE + AUTH_KEY_ID_SIZE + AUTH_MAC_SIZE
@@ -490,9 +490,8 @@ def _decode(data: bytes) -> RangingMessage:
                     raise DecodeError("duplicate-block", "two TDMA blocks")
                 tdma = data[start:end]
             elif kind == BLOCK_AUTH:
-                # Hook for authentication (v1 has none): the block must be the last one and
-                # its MAC covers data[:end - AUTH_MAC_SIZE]; verify it here, then require
-                # end == size ("trailing-bytes" otherwise) and refuse any block after it.
+                # swarmd.mac.auth removes a verified block before decoding: one still here
+                # reached a node without authentication (or was not the last block).
                 raise DecodeError("unsupported-auth", "authentication block")
             else:
                 raise DecodeError("unknown-critical-block", f"block type {kind:#04x}")

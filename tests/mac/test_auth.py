@@ -7,7 +7,15 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from swarmd.mac import wire
-from swarmd.mac.auth import REPLAY_WINDOW, AuthError, Key, Keyring, Verifier, seal
+from swarmd.mac.auth import (
+    REPLAY_WINDOW,
+    ROTATION_GRACE_S,
+    AuthError,
+    Key,
+    Keyring,
+    Verifier,
+    seal,
+)
 from swarmd.mac.message import BodyUnit, RangingMessage, SenderState, Stamp
 
 SECRET = bytes(range(16))
@@ -118,12 +126,40 @@ def test_a_rejected_frame_does_not_move_the_window() -> None:
     verifier.open(seal(frame(seq=11), keys, NOW), NOW)  # still in sequence
 
 
+def test_a_restarted_receiver_refuses_what_it_heard_before() -> None:
+    """Floors (the newest counters heard before a restart) refuse a recording replayed after."""
+    keys = ring()
+    before = Verifier(keys)
+    recording = [seal(frame(src=3, seq=seq), keys, NOW) for seq in range(100, 150)]
+    for sealed in recording:
+        before.open(sealed, NOW)
+    before.open(seal(frame(src=4, seq=7), keys, NOW), NOW)
+    assert before.newest() == {3: 149, 4: 7}
+    naive = Verifier(keys)
+    assert all(naive.open(sealed, NOW) for sealed in recording)  # without floors: all taken
+    restarted = Verifier(keys, floors=before.newest())
+    for sealed in recording:
+        with pytest.raises(AuthError) as err:
+            restarted.open(sealed, NOW)
+        assert err.value.reason == "auth-replay"
+    restarted.open(seal(frame(src=3, seq=150), keys, NOW), NOW)  # the sender's next frame
+    with pytest.raises(AuthError):  # within the window of 150, but heard before the restart
+        restarted.open(recording[-1], NOW)
+    assert restarted.newest() == {3: 150, 4: 7}  # 4 not heard since: its floor is kept
+
+
 def test_key_rotation_with_an_overlap() -> None:
     old = Key(1, SECRET, not_before=0, not_after=NOW + 60)
     new = Key(2, bytes(range(100, 132)), not_before=NOW, not_after=NOW + 3600)
     keys = ring(old, new)
     assert keys.sending_key(NOW - 1).key_id == 1
-    assert keys.sending_key(NOW + 1).key_id == 2  # newest valid key sends
+    # A receiver whose clock is behind ours does not take key 2 yet: the old key sends on.
+    assert keys.sending_key(NOW + ROTATION_GRACE_S - 1).key_id == 1
+    assert keys.sending_key(NOW + ROTATION_GRACE_S).key_id == 2  # newest valid key sends
+    behind = Verifier(keys)
+    behind.open(seal(frame(seq=1), keys, NOW + 30), NOW - 20)  # its clock 50 s behind ours
+    alone = Key(3, SECRET, not_before=NOW)
+    assert ring(alone).sending_key(NOW).key_id == 3  # nothing older: the new key at once
     from_old = seal(frame(seq=1), ring(old), NOW - 1)
     verifier = Verifier(keys)
     verifier.open(from_old, NOW + 30)  # overlap: a node still on the old key is heard
