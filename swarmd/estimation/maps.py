@@ -141,7 +141,8 @@ class MapConfig:
     map_timeout_s: float = 3.0
     #: Common nodes needed to merge a map; 3 non-collinear ones fix rotation and reflection.
     min_common: int = 3
-    #: Thinnest node set accepted to fix a frame (RMS distance to its best-fit line), m.
+    #: Thinnest node set accepted to fix a frame (RMS distance to its best-fit line), m;
+    #: must be > 0 (a collinear set fixes no frame and cannot be trilaterated from).
     min_width_m: float = 0.3
 
     def __post_init__(self) -> None:
@@ -150,8 +151,9 @@ class MapConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.min_common < 3:
             raise ValueError(f"min_common must be >= 3, got {self.min_common}")
-        if not self.min_width_m >= 0:
-            raise ValueError(f"min_width_m must be >= 0, got {self.min_width_m!r}")
+        # Width 0 would admit a flat (collinear) reference triangle: no trilateration on it.
+        if not self.min_width_m > 0:
+            raise ValueError(f"min_width_m must be > 0, got {self.min_width_m!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -740,8 +742,9 @@ class MapBuilder:
         """The report and map blocks for a message built at ``now``, in ``free_bytes`` at most.
 
         Fresh own distances (at most 2.55 s old) and the local map of the last
-        update; when both do not fit, each gets half the budget (or what the
-        other leaves), and each rotates through its entries.
+        update (no map block when that update built none); when both do not fit,
+        each gets half the budget (or what the other leaves), and each rotates
+        through its entries.
         """
         max_age = min(self.config.max_range_age_s, MAX_AGE_S)
         peers = [p for p, r in self._own.items() if now - r.t <= max_age]
@@ -789,6 +792,10 @@ class MapBuilder:
         neighbours = self.neighbours(now)
         local = build_local_map(self.addr, neighbours, self._ranges, now, cfg)
         self._latest = local
+        if local is None:
+            # Receivers take a map as fresh when it arrives: the last one, re-sent, would
+            # outlive what it was built from. The next map is published under a new epoch.
+            self._published = None
         merged = None
         if local is not None:
             received = {s: m for s, m in maps.items() if s in neighbours}

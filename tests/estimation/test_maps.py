@@ -29,6 +29,7 @@ from swarmd.estimation.maps import (
     trilaterate,
     width,
 )
+from swarmd.estimation.reports import read_blocks
 from swarmd.mac import wire
 from swarmd.mac.message import RangingMessage
 from swarmd.sim.experiments import run_experiment
@@ -365,6 +366,46 @@ def test_builder_forgets_what_is_old() -> None:
     late = b.update(60.0)
     assert late.local is None and late.merged is None
     assert b.neighbours(60.0) == frozenset() and b.neighbour_maps(60.0) == {}
+
+
+def test_a_builder_that_can_no_longer_map_stops_sending_its_last_map() -> None:
+    """Receivers stamp a map fresh on arrival: an old one re-sent would never time out."""
+    builders, t = exchange(GRID, hear_m=100.0, range_m=10.0, rounds=20)
+    b = builders[1]
+    assert b.update(t).local is not None
+    assert read_blocks(RangingMessage(1, 1, extensions=b.outgoing(t, 248)))[1] is not None
+    for late in (60.0, 600.0):
+        assert b.update(late).local is None
+        assert b.outgoing(late, 248) == ()
+    receiver = MapBuilder(9)
+    receiver.incoming(RangingMessage(1, 99, extensions=b.outgoing(600.0, 248)), 600.0)
+    assert receiver.neighbour_maps(600.0) == {}
+    # Once it can map again, it publishes the new map.
+    for k, r in builders[2]._ranges.items():
+        b._store(k, Range(r.distance_m, 700.0))
+    for p in GRID:
+        if p != 1 and math.dist(GRID[1], GRID[p]) <= 10.0:
+            b.add_distance(p, math.dist(GRID[1], GRID[p]), 700.0)
+    assert b.update(700.0).local is not None
+    assert read_blocks(RangingMessage(1, 2, extensions=b.outgoing(700.0, 248)))[1] is not None
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, math.nan])
+def test_a_zero_min_width_is_refused(bad: float) -> None:
+    """Width 0 admits a flat reference triangle, and trilateration on it has no solution."""
+    with pytest.raises(ValueError, match="min_width_m"):
+        MapConfig(min_width_m=bad)
+
+
+def test_a_flat_reference_triangle_is_never_used() -> None:
+    """Noisy ranges violating the triangle inequality (1.9 + 2.0 < 4.0) give a flat Y seed."""
+    ranges = {
+        pair(1, 2): Range(4.0, 0.0), pair(1, 3): Range(1.9, 0.0), pair(2, 3): Range(2.0, 0.0),
+        pair(1, 4): Range(2.5, -1.0), pair(2, 4): Range(2.5, -1.0), pair(3, 4): Range(1.5, -1.0),
+        pair(3, 5): Range(1.0, 0.0),
+    }  # fmt: skip
+    m = build_local_map(1, [2, 3, 4, 5], ranges, 0.0, MapConfig(min_width_m=1e-9))
+    assert m is not None and (m.x_seed, m.y_seed) == (2, 4)
 
 
 # --- the experiment, small ---------------------------------------------------------------------
