@@ -312,6 +312,18 @@ def run_auth_bench(*, repeat: int, out: TextIO) -> int:
 # --- the relative EKF -------------------------------------------------------------------------
 
 
+def _rot(a: float) -> npt.NDArray[np.float64]:
+    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+
+def _rot_integral(w: float, dt: float) -> npt.NDArray[np.float64]:
+    """integral_0^dt R(w s) ds."""
+    if w == 0.0:
+        return dt * np.eye(2)
+    return np.array([[math.sin(w * dt), math.cos(w * dt) - 1.0],
+                     [1.0 - math.cos(w * dt), math.sin(w * dt)]]) / w  # fmt: skip
+
+
 class NumpyRelativeEKF:
     """Seed 001 Eq. (2)-(6) in textbook matrix form on numpy arrays (no gating).
 
@@ -340,16 +352,18 @@ class NumpyRelativeEKF:
             x, y, yaw = self.state
             vix, viy, ri, vjx, vjy, rj = u
             c, s = math.cos(yaw), math.sin(yaw)
-            f = np.array([c * vjx - s * vjy - vix + ri * y, s * vjx + c * vjy - viy - ri * x,
-                          rj - ri])  # fmt: skip
-            a = np.array([[1.0, ri * dt, (-s * vjx - c * vjy) * dt],
-                          [-ri * dt, 1.0, (c * vjx - s * vjy) * dt],
-                          [0.0, 0.0, 1.0]])  # fmt: skip
+            # The exact solution with u held: p' = R(-ri dt) (p + R(yaw) M(rj) vj - M(ri) vi),
+            # M(w) = integral_0^dt R(w s) ds, by the closed form of the integral.
+            back = _rot(-ri * dt)
+            w = _rot(yaw) @ _rot_integral(rj, dt) @ np.array([vjx, vjy])
+            p = back @ (np.array([x, y]) + w - _rot_integral(ri, dt) @ np.array([vix, viy]))
+            a = np.eye(3)
+            a[:2, :2] = back
+            a[:2, 2] = back @ np.array([-w[1], w[0]])  # d/dyaw of R(yaw) is R(yaw + pi/2)
             b = dt * np.array([[-1.0, 0.0, y, c, -s, 0.0],
                                [0.0, -1.0, -x, s, c, 0.0],
                                [0.0, 0.0, -1.0, 0.0, 0.0, 1.0]])  # fmt: skip
-            self.state = self.state + f * dt
-            self.state[2] = wrap_angle(float(self.state[2]))
+            self.state = np.array([p[0], p[1], wrap_angle(yaw + (rj - ri) * dt)])
             # B Q B^T is per step dt^2; scaled to the noise per unit time of RelativeEKF.
             self.P = a @ self.P @ a.T + (self.config.q_step_s / dt) * (b @ self.Q @ b.T)
 

@@ -42,8 +42,8 @@ __all__ = ["NodeEstimation"]
 
 #: Counter names, pre-registered so that a status reader sees zeros.
 _COUNTERS: Final = (
-    "odometry", "odometry_rejected", "fused", "onboard_distances", "neighbor_states",
-    "tracks_started", "tracks_dropped",
+    "odometry", "odometry_rejected", "fused", "reseeded", "onboard_distances",
+    "neighbor_states", "tracks_started", "tracks_dropped",
 )  # fmt: skip
 
 
@@ -126,6 +126,8 @@ class NodeEstimation:
         elif isinstance(result, DistanceRejected):
             reason = result.reason.value
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
+            # A degenerate distance that moved the estimate out of the no-gradient cone.
+            self.counters["reseeded"] += result.reseeded
         elif isinstance(result, TrackDropped):
             self.counters["tracks_dropped"] += 1
             self._updated.pop(result.peer, None)

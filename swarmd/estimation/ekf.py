@@ -5,9 +5,9 @@ horizontal frame (z vertical). Inputs ``U_ij = [v_i, r_i, v_j, r_j]``: both
 robots' horizontal velocities (each in its own horizontal frame) and yaw rates.
 Measurements: the UWB distance and both heights.
 
-* Prediction, Eq. (2)-(3): ``X += f(X, U) dt`` with
+* Prediction, Eq. (2)-(3): ``dX/dt = f(X, U)`` with
   ``f = [R(psi) v_j - v_i - S r_i p; r_j - r_i]`` and ``P = A P A^T + B Q B^T``,
-  ``A = I + dt df/dX`` and ``B = dt df/dU`` the Jacobians of the discrete model.
+  ``A`` and ``B = dt df/dU`` the Jacobians of the discrete model.
 * Update, Eq. (4)-(6): ``z = sqrt(x^2 + y^2 + (h_j - h_i)^2)``,
   ``H = [x/z, y/z, 0]``, scalar Kalman gain.
 
@@ -20,14 +20,26 @@ Choices the paper leaves open, and why:
   exactly the paper's ``B Q B^T`` at dt = ``q_step_s`` and the same noise per
   second at any other call rate (the daemon predicts whenever odometry or a
   message arrives, not on a fixed tick).
-* **Long predictions** are split into steps of at most ``max_step_s`` (Euler
-  integration of the rotation terms).
+* **Exact discretisation.** The paper's ``X += f dt`` (explicit Euler) turns the
+  rotation term ``-S r_i p`` into a stretch: |p| grows by sqrt(1 + (r_i dt)^2) a
+  step while we yaw (2 m became 2.16 m after 3 s at 1 rad/s, predicting at 20 Hz).
+  With the inputs held over a step the kinematics have a closed-form solution,
+  a rotation by ``-r_i dt`` of the position plus both displacements, and that is
+  what a step applies; ``A`` is its exact Jacobian. Long predictions are still
+  split into steps of at most ``max_step_s`` so that the added noise follows the state.
+* **Long gaps.** A prediction over more than ``max_gap_s`` re-initialises the
+  filter (P0 around its last estimate) instead of integrating: held inputs say
+  nothing about that long, and a gap of days would take millions of steps.
 * **Covariance update** in Joseph form, ``(I - KH) P (I - KH)^T + K R K^T``,
   keeping only the six distinct entries: symmetric by construction, and positive
   semi-definite up to rounding for any gain.
 * **No gradient.** While the predicted neighbour is almost straight above or
   below us (at the start, the paper's zero estimate), ``H`` is near zero and a
-  linearised update overshoots; such distances are skipped (``min_gradient``).
+  linearised update overshoots; such distances are rejected (``min_gradient``,
+  ``degenerate``). Nothing moves an estimate out of that cone while the pair
+  hovers, so when the distance clearly says the neighbour is outside it, the
+  estimate is re-seeded at the distance's horizontal radius along its bearing
+  (+x from zero) with the horizontal covariance back at P0 (``reseeded``).
 * **Outliers.** The paper median-filters raw UWB distances before the EKF
   (§VII-A). Here the filter gates on the normalised innovation instead:
   a distance whose innovation exceeds ``gate_sigma`` standard deviations of its
@@ -71,6 +83,19 @@ def wrap_angle(a: float) -> float:
     return a - _PI
 
 
+def _rotation_integral(w: float, dt: float) -> tuple[float, float]:
+    """``(sin(w dt) / w, (1 - cos(w dt)) / w)``: ``integral_0^dt R(w s) ds = [[a, -b], [b, a]]``.
+
+    Without cancellation (``1 - cos`` as ``2 sin^2``), and its limit (dt, w dt^2 / 2)
+    at small angles.
+    """
+    phi = w * dt
+    if -1e-6 < phi < 1e-6:
+        return dt * (1.0 - phi * phi / 6.0), 0.5 * phi * dt
+    half = math.sin(0.5 * phi)
+    return math.sin(phi) / w, 2.0 * half * half / w
+
+
 @dataclass(frozen=True, slots=True)
 class EkfConfig:
     """Filter parameters; the defaults are seed 001 §VI-A's."""
@@ -85,8 +110,12 @@ class EkfConfig:
     p0: tuple[float, float, float] = (10.0, 10.0, 0.1)
     #: The prediction step Q is defined at (the paper's dt), s.
     q_step_s: float = 0.01
-    #: Longer predictions are integrated in steps of at most this, s.
+    #: Longer predictions are integrated in steps of at most this, s (the state is exact
+    #: at any step; the steps let the added noise follow the state).
     max_step_s: float = 0.1
+    #: A prediction over a longer gap than this re-initialises the filter (P0, same
+    #: estimate) instead of integrating: held inputs are no model of that long, s.
+    max_gap_s: float = 5.0
     #: Innovation gate in standard deviations; None disables gating.
     gate_sigma: float | None = 5.0
     #: After this many gated distances in a row, the next one is fused regardless.
@@ -105,6 +134,7 @@ class EkfConfig:
             "r_distance": self.r_distance,
             "q_step_s": self.q_step_s,
             "max_step_s": self.max_step_s,
+            "max_gap_s": self.max_gap_s,
             "max_distance_m": self.max_distance_m,
         }
         for name, value in positive.items():
@@ -131,6 +161,7 @@ class RelativeEKF:
 
     __slots__ = (
         "_gate2",
+        "_max_gap",
         "_max_rejections",
         "_max_step",
         "_min_gradient2",
@@ -179,6 +210,7 @@ class RelativeEKF:
         self._r2 = cfg.r_distance**2
         self._noise_scale = cfg.q_step_s
         self._max_step = cfg.max_step_s
+        self._max_gap = cfg.max_gap_s
         self._gate2 = math.inf if cfg.gate_sigma is None else cfg.gate_sigma**2
         self._max_rejections = cfg.max_rejections
         self._min_gradient2 = cfg.min_gradient**2
@@ -212,52 +244,106 @@ class RelativeEKF:
 
     # -- prediction --------------------------------------------------------------------------
 
-    def predict(self, inputs: RelativeInputs, now: float) -> None:
-        """Integrate Eq. (2)-(3) from the filter's time to ``now`` with ``inputs`` held."""
+    def predict(self, inputs: RelativeInputs, now: float) -> bool:
+        """Integrate Eq. (2)-(3) from the filter's time to ``now`` with ``inputs`` held.
+
+        False, and the filter re-initialised at ``now`` with P0 around its last
+        estimate (see :meth:`reinitialise`), when the gap is beyond ``max_gap_s``:
+        integrating it would cost O(gap) steps and end far off, or overflow.
+        """
         if not math.isfinite(now):
             raise ValueError(f"now must be finite, got {now!r}")
         remaining = now - self.t
         if not remaining > 0.0:
-            return
+            return True
+        if remaining > self._max_gap:
+            self.reinitialise(now)
+            return False
         self.t = now
         max_step = self._max_step
         while remaining > max_step:
             self._step(inputs, max_step)
             remaining -= max_step
         self._step(inputs, remaining)
+        return True
+
+    def reinitialise(
+        self,
+        now: float,
+        *,
+        x: float | None = None,
+        y: float | None = None,
+        yaw: float | None = None,
+    ) -> None:
+        """Start over at ``now`` with P0: at the given pose, or the current estimate's parts."""
+        p0 = self.config.p0
+        self.t = now
+        self.x = self.x if x is None else x
+        self.y = self.y if y is None else y
+        self.yaw = self.yaw if yaw is None else wrap_angle(yaw)
+        self.p00, self.p01, self.p02, self.p11, self.p12, self.p22 = (
+            p0[0], 0.0, 0.0, p0[1], 0.0, p0[2])  # fmt: skip
+        self._rejections = 0
+
+    def is_finite(self) -> bool:
+        """State and covariance are all finite (one sum: NaN and inf propagate through it).
+
+        Also False when they are so large that the sum overflows: no less broken.
+        """
+        return math.isfinite(
+            self.x + self.y + self.yaw + self.p00 + self.p01 + self.p02 + self.p11 + self.p12
+            + self.p22
+        )  # fmt: skip
 
     def _step(self, inputs: RelativeInputs, dt: float) -> None:
+        """One step of the exact solution of Eq. (2) with the inputs held over ``dt``.
+
+        With ``M(w) = integral_0^dt R(w s) ds`` (a scaled rotation):
+        ``p' = R(-r_i dt) (p + R(psi) M(r_j) v_j - M(r_i) v_i)``, ``psi' = psi + (r_j - r_i) dt``.
+        Explicit Euler would grow |p| by a factor sqrt(1 + (r_i dt)^2) per step while
+        we yaw; this keeps it, at any step length. ``A`` is this map's Jacobian.
+        """
         vix, viy, ri, vjx, vjy, rj = inputs
         x, y = self.x, self.y
         c = math.cos(self.yaw)
         s = math.sin(self.yaw)
-        # R(psi) v_j: the neighbour's velocity in our frame.
-        rvx = c * vjx - s * vjy
-        rvy = s * vjx + c * vjy
-        # A = I + dt df/dX = [[1, a, b], [-a, 1, d], [0, 0, 1]].
-        a = ri * dt
-        b = -rvy * dt
-        d = rvx * dt
+        sj, kj = _rotation_integral(rj, dt)
+        si, ki = _rotation_integral(ri, dt)
+        # w = R(psi) M(r_j) v_j: the neighbour's displacement, in our frame at the step's start.
+        mx = sj * vjx - kj * vjy
+        my = kj * vjx + sj * vjy
+        wx = c * mx - s * my
+        wy = s * mx + c * my
+        # R(-r_i dt) = [[ca, sa], [-sa, ca]].
+        phi = ri * dt
+        ca = math.cos(phi)
+        sa = math.sin(phi)
+        # A = [[ca, sa, b], [-sa, ca, d], [0, 0, 1]], [b, d] = R(-r_i dt) [-wy, wx].
+        b = sa * wx - ca * wy
+        d = ca * wx + sa * wy
         p00, p01, p02, p11, p12, p22 = self.p00, self.p01, self.p02, self.p11, self.p12, self.p22
         # A P, rows 0 and 1 (row 2 is P's row 2).
-        r00 = p00 + a * p01 + b * p02
-        r01 = p01 + a * p11 + b * p12
-        r02 = p02 + a * p12 + b * p22
-        r10 = -a * p00 + p01 + d * p02
-        r11 = -a * p01 + p11 + d * p12
-        r12 = -a * p02 + p12 + d * p22
+        r00 = ca * p00 + sa * p01 + b * p02
+        r01 = ca * p01 + sa * p11 + b * p12
+        r02 = ca * p02 + sa * p12 + b * p22
+        r10 = -sa * p00 + ca * p01 + d * p02
+        r11 = -sa * p01 + ca * p11 + d * p12
+        r12 = -sa * p02 + ca * p12 + d * p22
         # + B Q B^T per unit time: dt * q_step * J Q J^T, J = df/dU.
         k = dt * self._noise_scale
         qv2 = self._qv2
         kqr = k * self._qr2
-        self.p00 = r00 + a * r01 + b * r02 + k * 2.0 * qv2 + kqr * y * y
-        self.p01 = -a * r00 + r01 + d * r02 - kqr * x * y
+        self.p00 = ca * r00 + sa * r01 + b * r02 + k * 2.0 * qv2 + kqr * y * y
+        self.p01 = -sa * r00 + ca * r01 + d * r02 - kqr * x * y
         self.p02 = r02 - kqr * y
-        self.p11 = -a * r10 + r11 + d * r12 + k * 2.0 * qv2 + kqr * x * x
+        self.p11 = -sa * r10 + ca * r11 + d * r12 + k * 2.0 * qv2 + kqr * x * x
         self.p12 = r12 + kqr * x
         self.p22 = p22 + 2.0 * kqr
-        self.x = x + (rvx - vix + ri * y) * dt
-        self.y = y + (rvy - viy - ri * x) * dt
+        # Our own displacement M(r_i) v_i, in our frame at the step's start.
+        px = x + wx - (si * vix - ki * viy)
+        py = y + wy - (ki * vix + si * viy)
+        self.x = ca * px + sa * py
+        self.y = ca * py - sa * px
         yaw = self.yaw + (rj - ri) * dt
         self.yaw = yaw if -_PI < yaw <= _PI else wrap_angle(yaw)
 
@@ -286,7 +372,9 @@ class RelativeEKF:
             or horizontal2 == 0.0
             or not math.isfinite(innovation)
         ):
-            return DistanceRejected(t, self.peer, RejectReason.DEGENERATE)
+            if not math.isfinite(innovation):
+                return DistanceRejected(t, self.peer, RejectReason.DEGENERATE)
+            return self._degenerate(distance_m, dh, horizontal2, innovation)
         h0 = x / z
         h1 = y / z
         p00, p01, p02, p11, p12, p22 = self.p00, self.p01, self.p02, self.p11, self.p12, self.p22
@@ -335,6 +423,37 @@ class RelativeEKF:
         self.p00, self.p01, self.p02, self.p11, self.p12, self.p22 = c00, c01, c02, c11, c12, c22
         cov = Covariance3(c00, c01, c02, c11, c12, c22)
         return PoseUpdated(RelativePose(t, self.peer, self.x, self.y, self.yaw, cov), innovation)
+
+    def _degenerate(
+        self, distance_m: float, dh: float, horizontal2: float, innovation: float
+    ) -> DistanceRejected:
+        """No gradient at the estimate; re-seed it if the distance says it is far off.
+
+        Inside the cone nothing moves the estimate out while the pair hovers, so
+        every distance would be rejected for good. When the distance clearly puts
+        the neighbour outside the cone (``rho = sqrt(d^2 - dh^2)`` at least twice the
+        cone's radius, and ``d^2 - dh^2`` over three standard deviations of its noise,
+        ``2 d r_distance``), the estimate is moved to radius ``rho`` along its bearing
+        (+x if it has none) with the horizontal covariance back at P0.
+        """
+        rho2 = distance_m * distance_m - dh * dh
+        reseed = (
+            rho2 >= 4.0 * self._min_gradient2 * distance_m * distance_m
+            and rho2 > 6.0 * distance_m * self.config.r_distance
+        )
+        if reseed:
+            rho = math.sqrt(rho2)
+            if horizontal2 > 0.0:
+                h = math.sqrt(horizontal2)
+                self.x, self.y = rho * self.x / h, rho * self.y / h
+            else:
+                self.x, self.y = rho, 0.0
+            p0 = self.config.p0
+            self.p00, self.p01, self.p02, self.p11, self.p12 = p0[0], 0.0, 0.0, p0[1], 0.0
+            self._rejections = 0
+        return DistanceRejected(
+            self.t, self.peer, RejectReason.DEGENERATE, innovation, reseeded=reseed
+        )
 
 
 #: Smallest Cholesky pivot allowed, relative to the largest variance (see below).

@@ -94,13 +94,16 @@ class RejectReason(StrEnum):
 
 @dataclass(frozen=True, slots=True)
 class DistanceRejected:
-    """A distance was not fused, and why (the estimate is unchanged)."""
+    """A distance was not fused, and why (the estimate is unchanged unless ``reseeded``)."""
 
     t: float
     peer: int
     reason: RejectReason
     #: Measured minus predicted distance, when one was computed, m.
     innovation_m: float | None = None
+    #: DEGENERATE only: the distance put the neighbour clearly outside the no-gradient
+    #: cone, so the estimate was moved to that range along its bearing, with P0 again.
+    reseeded: bool = False
 
 
 @dataclass(frozen=True, slots=True)

@@ -225,18 +225,143 @@ def test_implausible_distances_are_rejected_without_changing_the_estimate(bad: f
     assert ekf.pose() == before
 
 
-@pytest.mark.parametrize("peer_height", [1.0, 1.5])
-def test_no_update_while_the_neighbour_is_predicted_straight_above(peer_height: float) -> None:
-    """The paper's zero initial estimate: H is zero or undefined, the distance is skipped."""
+@pytest.mark.parametrize("peer_height", [1.0, 3.0])
+def test_no_update_while_the_neighbour_is_predicted_and_measured_straight_above(
+    peer_height: float,
+) -> None:
+    """The paper's zero initial estimate: H is zero or undefined, the distance is skipped.
+
+    The distance (2.05 m, 0 or 2 m of height difference) does not clearly put the
+    neighbour elsewhere at 2 m above, so nothing moves; level, it re-seeds the estimate.
+    """
     ekf = RelativeEKF(2, 0.0)
-    out = ekf.update(2.0, 1.0, peer_height, 0.0)
+    out = ekf.update(2.05, 1.0, peer_height, 0.0)
     assert isinstance(out, DistanceRejected) and out.reason is RejectReason.DEGENERATE
-    ekf.predict(U, 0.01)  # 1 cm of relative motion
-    out = ekf.update(2.0, 1.0, peer_height, 0.01)
-    if peer_height != 1.0:  # still almost straight above
-        assert isinstance(out, DistanceRejected) and out.reason is RejectReason.DEGENERATE
+    if peer_height == 1.0:
+        assert out.reseeded and (ekf.x, ekf.y) == (2.05, 0.0)
+        return
+    assert not out.reseeded and (ekf.x, ekf.y) == (0.0, 0.0)
+    ekf.predict(U, 0.01)  # 1 cm of relative motion: still almost straight above
+    out = ekf.update(2.05, 1.0, peer_height, 0.01)
+    assert isinstance(out, DistanceRejected) and out.reason is RejectReason.DEGENERATE
+    assert not out.reseeded
     ekf.predict(U, 0.5)  # half a metre away: a usable direction
-    assert isinstance(ekf.update(2.0, 1.0, peer_height, 0.5), PoseUpdated)
+    assert isinstance(ekf.update(2.05, 1.0, peer_height, 0.5), PoseUpdated)
+
+
+def test_an_estimate_stuck_in_the_no_gradient_cone_is_reseeded_at_the_measured_range() -> None:
+    """1 m height difference, estimate 5 cm off, truth 2 m ahead, nobody moves (20 Hz, 60 s).
+
+    Without the re-seed, all 1200 distances were rejected and the estimate stayed put.
+    """
+    cov = Covariance3(0.5, 0.1, 0.02, 0.4, 0.03, 0.05)
+    ekf = RelativeEKF(2, 0.0, x=0.05, y=0.0, yaw=0.2, cov=cov)
+    d = math.sqrt(5.0)
+    outcomes = []
+    for k in range(1, 1201):
+        ekf.predict(RelativeInputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), 0.05 * k)
+        outcomes.append(ekf.update(d, 0.5, 1.5, 0.05 * k))
+    first = outcomes[0]
+    assert isinstance(first, DistanceRejected) and first.reason is RejectReason.DEGENERATE
+    assert first.reseeded and first.innovation_m == pytest.approx(d - math.hypot(0.05, 1.0))
+    assert all(isinstance(o, PoseUpdated) for o in outcomes[1:])
+    assert (ekf.x, ekf.y) == pytest.approx((2.0, 0.0), abs=1e-9)
+    # Right after the re-seed: the horizontal covariance is P0's, yaw's is kept.
+    again = RelativeEKF(2, 0.0, x=0.0, y=-0.03, yaw=0.2, cov=cov)
+    out = again.update(d, 0.5, 1.5, 0.0)
+    assert isinstance(out, DistanceRejected) and out.reseeded
+    assert (again.x, again.y) == pytest.approx((0.0, -2.0))  # along the estimate's bearing
+    p0 = EkfConfig().p0
+    assert again.covariance == (p0[0], 0.0, 0.0, p0[1], 0.0, 0.05)
+    assert again.yaw == 0.2
+
+
+def test_predicted_range_is_kept_while_yawing_at_any_predict_rate() -> None:
+    """Own yaw 1 or 2 rad/s for 3 s, a hovering neighbour 2 m away: |p| stays 2 m.
+
+    Explicit Euler grew it to 2.156 m (1 rad/s, 20 Hz) and 3.602 m (2 rad/s, one 3 s call).
+    """
+    for r in (1.0, 2.0):
+        u = RelativeInputs(0.0, 0.0, r, 0.0, 0.0, 0.0)
+        for hz in (100, 20, 10, 1 / 3):
+            ekf = RelativeEKF(2, 0.0, x=2.0, y=0.0)
+            for k in range(1, int(3 * hz) + 1):
+                ekf.predict(u, k / hz)
+            assert ekf.t == pytest.approx(3.0)
+            assert math.hypot(ekf.x, ekf.y) == pytest.approx(2.0, abs=1e-12)
+            assert math.atan2(ekf.y, ekf.x) == pytest.approx(wrap_angle(-3.0 * r), abs=1e-9)
+
+
+def test_prediction_is_the_exact_solution_of_the_kinematics_with_held_inputs() -> None:
+    """Two rigid bodies with constant body-frame velocities and yaw rates, over 2 s."""
+    yi, ri, bi = 0.4, 0.7, np.array([0.5, 0.1])
+    yj, rj, bj = -0.7, -1.1, np.array([-0.2, 0.6])
+
+    def rot(a: float) -> np.ndarray:
+        return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+    def world(p0: np.ndarray, yaw: float, r: float, b: np.ndarray, t: float) -> np.ndarray:
+        # integral of R(yaw + r s) b ds
+        m = np.array(
+            [[math.sin(r * t), math.cos(r * t) - 1], [1 - math.cos(r * t), math.sin(r * t)]]
+        )
+        return p0 + rot(yaw) @ (m / r) @ b
+
+    pi0, pj0, t = np.array([0.3, -0.2]), np.array([2.0, 1.5]), 2.0
+    rel0 = rot(-yi) @ (pj0 - pi0)
+    rel = rot(-(yi + ri * t)) @ (world(pj0, yj, rj, bj, t) - world(pi0, yi, ri, bi, t))
+    u = RelativeInputs(bi[0], bi[1], ri, bj[0], bj[1], rj)
+    got = state_after(rel0[0], rel0[1], yj - yi, u, t)
+    assert got[:2] == pytest.approx(rel, abs=1e-12)
+    assert got[2] == pytest.approx(wrap_angle(yj - yi + (rj - ri) * t), abs=1e-12)
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.1])
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_transition_jacobian_is_the_finite_difference_of_the_step(dt: float, seed: int) -> None:
+    """A of P' = A P A^T + dt q_step J Q J^T against central differences of the step.
+
+    Large yaw rates (up to 3 rad/s) so that a first-order A would be visibly off.
+    """
+    rng = random.Random(seed)
+    cfg = EkfConfig()
+    u = RelativeInputs(*(rng.uniform(-3, 3) for _ in range(6)))
+    x0 = np.array([rng.uniform(-4, 4), rng.uniform(-4, 4), rng.uniform(-3, 3)])
+    eps = 1e-6
+    a = np.empty((3, 3))
+    for k in range(3):
+        dx = np.zeros(3)
+        dx[k] = eps
+        a[:, k] = (state_after(*(x0 + dx), u, dt) - state_after(*(x0 - dx), u, dt)) / (2 * eps)
+    x, y, yaw = x0
+    c, s = math.cos(yaw), math.sin(yaw)
+    j = np.array([[-1.0, 0.0, y, c, -s, 0.0], [0.0, -1.0, -x, s, c, 0.0],
+                  [0.0, 0.0, -1.0, 0.0, 0.0, 1.0]])  # fmt: skip
+    qv2, qr2 = cfg.q_velocity**2, cfg.q_yaw_rate**2
+    q = np.diag([qv2, qv2, qr2, qv2, qv2, qr2])
+    p = np.array([[2.0, 0.3, -0.1], [0.3, 1.5, 0.2], [-0.1, 0.2, 0.4]])
+    expected = a @ p @ a.T + dt * cfg.q_step_s * (j @ q @ j.T)
+    cov = Covariance3(p[0, 0], p[0, 1], p[0, 2], p[1, 1], p[1, 2], p[2, 2])
+    ekf = RelativeEKF(2, 0.0, cfg, x=x, y=y, yaw=yaw, cov=cov)
+    ekf.predict(u, dt)
+    assert matrix(ekf.covariance) == pytest.approx(expected, rel=1e-7, abs=1e-9)
+
+
+def test_a_gap_beyond_max_gap_reinitialises_instead_of_integrating() -> None:
+    """A 1e6 s gap took 19 s of steps and ended in NaN; now it is a fresh P0 at once."""
+    u = RelativeInputs(0.0, 0.0, 0.5, 0.3, 0.0, 0.0)
+    cfg = EkfConfig(max_gap_s=5.0)
+    cov = Covariance3(0.01, 0.0, 0.0, 0.01, 0.0, 0.01)
+    ekf = RelativeEKF(2, 0.0, cfg, x=2.0, y=0.5, yaw=0.3, cov=cov)
+    assert ekf.predict(u, 5.0) is True  # up to the limit: integrated
+    moved = (ekf.x, ekf.y, ekf.yaw)
+    assert moved != (2.0, 0.5, 0.3)
+    for gap in (5.01, 1e6):
+        assert ekf.predict(u, ekf.t + gap) is False
+        assert (ekf.x, ekf.y, ekf.yaw) == moved  # not integrated
+        assert ekf.covariance == (10.0, 0.0, 0.0, 10.0, 0.0, 0.1)
+        assert ekf.is_finite()
+    assert ekf.t == pytest.approx(5.0 + 5.01 + 1e6)
 
 
 def test_time_never_goes_backwards_and_extrapolation_leaves_the_filter_alone() -> None:
@@ -267,7 +392,7 @@ def test_wrap_angle() -> None:
     "kwargs",
     [{"q_velocity": 0.0}, {"r_distance": -1.0}, {"p0": (1.0, 1.0)}, {"p0": (1.0, 0.0, 1.0)},
      {"gate_sigma": 0.0}, {"max_rejections": -1}, {"max_step_s": math.nan},
-     {"min_gradient": 0.0}, {"min_gradient": 1.0}],
+     {"min_gradient": 0.0}, {"min_gradient": 1.0}, {"max_gap_s": 0.0}, {"max_gap_s": math.inf}],
 )  # fmt: skip
 def test_bad_config_is_refused(kwargs: dict[str, object]) -> None:
     with pytest.raises(ValueError):
