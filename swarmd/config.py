@@ -148,14 +148,28 @@ class EstimationSection(_Strict):
     max_tracks: int = Field(32, ge=1, le=254)
     #: Own odometry older than this is not shared in the state block, s.
     odometry_max_age_s: float = Field(0.5, gt=0)
+    #: A neighbour's shared velocity is held this long at most, then taken as zero (a
+    #: message of it without a state block does the same at once), s.
+    peer_state_max_age_s: float = Field(1.0, gt=0)
+    #: A filter not predicted for longer than this starts over at P0, s.
+    max_gap_s: float = Field(5.0, gt=0)
+    #: Odometry (own or shared) beyond these is refused: horizontal speed, m/s; yaw
+    #: rate, rad/s; height magnitude, m.
+    max_speed_m_s: float = Field(20.0, gt=0)
+    max_yaw_rate_rad_s: float = Field(20.0, gt=0)
+    max_height_m: float = Field(1000.0, gt=0)
 
     def to_config(self) -> LocalizerConfig:
         """The localizer's configuration."""
         ekf = EkfConfig(
             q_velocity=self.q_velocity, q_yaw_rate=self.q_yaw_rate, r_distance=self.r_distance,
-            gate_sigma=self.gate_sigma or None,
+            gate_sigma=self.gate_sigma or None, max_gap_s=self.max_gap_s,
         )  # fmt: skip
-        return LocalizerConfig(ekf=ekf, hold_time_s=self.hold_time_s, max_tracks=self.max_tracks)
+        return LocalizerConfig(
+            ekf=ekf, hold_time_s=self.hold_time_s, max_tracks=self.max_tracks,
+            peer_state_max_age_s=self.peer_state_max_age_s, max_speed_m_s=self.max_speed_m_s,
+            max_yaw_rate_rad_s=self.max_yaw_rate_rad_s, max_height_m=self.max_height_m,
+        )  # fmt: skip
 
 
 class NodeConfig(_Strict):

@@ -26,15 +26,21 @@ says when a distance last corrected it (``updated``).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from typing import Final
 
 from swarmd.api import RangePayload, RelposeEntry, RelposePayload
 from swarmd.backends.base import NeighborState, Odometry, OnboardDistance, SensorEvent
 from swarmd.config import EstimationSection
-from swarmd.estimation.events import DistanceRejected, PoseUpdated, TrackDropped
-from swarmd.estimation.localizer import RelativeLocalizer
+from swarmd.estimation.events import (
+    DistanceRejected,
+    EstimationEvent,
+    PoseUpdated,
+    StateRejected,
+    TrackDropped,
+    TrackStarted,
+)
+from swarmd.estimation.localizer import RelativeLocalizer, plausible_state
 from swarmd.mac.events import DistanceMeasured, NeighborExpired, RangingEvent
 from swarmd.mac.message import RangingMessage, SenderState
 
@@ -43,7 +49,7 @@ __all__ = ["NodeEstimation"]
 #: Counter names, pre-registered so that a status reader sees zeros.
 _COUNTERS: Final = (
     "odometry", "odometry_rejected", "fused", "reseeded", "onboard_distances",
-    "neighbor_states", "tracks_started", "tracks_dropped",
+    "neighbor_states", "states_rejected", "tracks_started", "tracks_dropped",
 )  # fmt: skip
 
 
@@ -56,8 +62,9 @@ class NodeEstimation:
         self.config = config
         self.address = address
         self._wall = wall_clock
+        self._limits = limits = config.to_config()
         #: The relative EKFs, with estimation enabled.
-        self.localizer = RelativeLocalizer(config.to_config()) if config.enabled else None
+        self.localizer = RelativeLocalizer(limits) if config.enabled else None
         self._odometry: Odometry | None = None
         self._odometry_at = -float("inf")
         #: Wall time of the last distance fused per neighbour.
@@ -71,15 +78,17 @@ class NodeEstimation:
     def sensor(self, event: SensorEvent, now: float) -> RangePayload | None:
         """A backend sensor event; a ``range`` payload to publish for a fresh onboard distance."""
         if isinstance(event, Odometry):
-            if not all(map(math.isfinite, event.sender_state())):
-                # It would poison every filter and the state block of every message.
+            state = event.sender_state()
+            if not plausible_state(state, self._limits):
+                # Not finite, or beyond the physical bounds of [estimation]: it would
+                # poison every filter and the state block of every message.
                 self.counters["odometry_rejected"] += 1
                 return None
             self._odometry = event
             self._odometry_at = now
             self.counters["odometry"] += 1
             if self.localizer is not None:
-                self.localizer.odometry(event.sender_state(), now)
+                self._results(self.localizer.odometry(state, now))
             return None
         if isinstance(event, NeighborState):
             self._neighbor_state(event, now)
@@ -92,8 +101,7 @@ class NodeEstimation:
             return  # the log repeats the latest state: holding it again adds nothing
         self.counters["neighbor_states"] += 1
         if self.localizer is not None:
-            started = self.localizer.peer_odometry(event.peer, event.state, now)
-            self.counters["tracks_started"] += len(started)
+            self._results(self.localizer.peer_odometry(event.peer, event.state, now))
 
     def _onboard(self, event: OnboardDistance, now: float) -> RangePayload | None:
         if not event.fresh:
@@ -108,15 +116,18 @@ class NodeEstimation:
 
     def message(self, msg: RangingMessage, now: float) -> None:
         """A neighbour's message, after the core processed it (its distances come first)."""
-        if self.localizer is not None:  # what it returns is TrackStarted, if anything
-            self.counters["tracks_started"] += len(self.localizer.receive(msg, now))
+        if self.localizer is not None:
+            self._results(self.localizer.receive(msg, now))
 
     def ranging_event(self, event: RangingEvent) -> None:
         """One of the core's events: distances are fused, an expired neighbour is dropped."""
         localizer = self.localizer
         if localizer is None or not isinstance(event, DistanceMeasured | NeighborExpired):
             return
-        for result in localizer.handle_event(event):
+        self._results(localizer.handle_event(event))
+
+    def _results(self, results: list[EstimationEvent]) -> None:
+        for result in results:
             self._result(result)
 
     def _result(self, result: object) -> None:
@@ -131,6 +142,11 @@ class NodeEstimation:
         elif isinstance(result, TrackDropped):
             self.counters["tracks_dropped"] += 1
             self._updated.pop(result.peer, None)
+        elif isinstance(result, TrackStarted):
+            self.counters["tracks_started"] += 1
+        elif isinstance(result, StateRejected) and result.peer is not None:
+            self.counters["states_rejected"] += 1  # ours never reach the localizer
+        # TrackReset: counted by the localizer (its distance() returns no events).
 
     def timer(self, now: float) -> None:
         """Forget neighbours silent for the hold time (call at least at ``publish_hz``)."""
@@ -181,5 +197,7 @@ class NodeEstimation:
             "tracked": list(self.localizer.peers) if self.localizer is not None else [],
             # Neighbour states not tracked: every one of [estimation] max_tracks in use.
             "tracks_full": self.localizer.refused_full if self.localizer is not None else 0,
+            # Filters started over at P0 (a gap beyond max_gap_s, or non-finite), by reason.
+            "tracks_reset": dict(self.localizer.resets) if self.localizer is not None else {},
             "rejected": dict(self.rejected),
         }

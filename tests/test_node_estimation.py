@@ -5,11 +5,12 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+from pathlib import Path
 
 import pytest
 
 from swarmd.api import RangePayload, RelposePayload
-from swarmd.backends.base import Odometry, OnboardDistance, RxFrame, SensorEvent
+from swarmd.backends.base import NeighborState, Odometry, OnboardDistance, RxFrame, SensorEvent
 from swarmd.config import EstimationSection, NodeConfig
 from swarmd.mac import wire
 from swarmd.mac.events import DistanceMeasured, RangingKind
@@ -62,6 +63,39 @@ def test_non_finite_odometry_is_counted_and_changes_nothing(config: EstimationSe
         assert all(math.isfinite(e.x) and math.isfinite(e.y) for e in relpose.peers)
 
 
+@pytest.mark.parametrize("config", [ON, EstimationSection()], ids=["estimation", "odometry only"])
+def test_finite_but_absurd_odometry_is_refused_and_relpose_stays_valid(
+    config: EstimationSection,
+) -> None:
+    """One vx = 1e200 sample used to make P NaN for good (relpose cov: null, against its schema)."""
+    est = _estimation(config)
+    est.sensor(_odo(0.0), 0.0)
+    est.message(_message(2, SenderState(0.1, 0.0, 0.0, 1.0)), 0.0)
+    assert est.sensor(_odo(0.01, vx=1e200), 0.01) is None
+    assert est.sensor(_odo(0.02, vy=-50.0), 0.02) is None  # finite, beyond max_speed_m_s
+    assert est.counters["odometry_rejected"] == 2 and est.counters["odometry"] == 1
+    block = est.state_block(0.03)
+    assert block is not None and block.vx == 0.0  # not shared either
+    if not config.enabled:
+        return
+    est.sensor(NeighborState(0.03, 2, SenderState(0.0, 1e9, 0.0, 1.0), True, 30), 0.03)
+    assert est.counters["states_rejected"] == 1
+    for k in range(1, 200):
+        t = 0.03 + 0.05 * k
+        est.sensor(_odo(t), t)
+        est.message(_message(2, SenderState(0.0, 0.0, 0.0, 1.0)), t)
+        est.ranging_event(DistanceMeasured(t, 2, 1, RangingKind.REGULAR, 640, 2.0, (0,) * 6))  # type: ignore[arg-type]
+    assert est.counters["fused"] >= 190 and est.status()["tracks_reset"] == {}
+    payload = est.relpose(10.0)
+    assert payload is not None
+    (entry,) = payload.peers
+    assert all(math.isfinite(v) for v in (entry.x, entry.y, *entry.cov))
+    assert entry.x == pytest.approx(2.0, abs=0.05)
+    schema = json.loads(Path("docs/schemas/relpose.json").read_text())
+    jsonschema = pytest.importorskip("jsonschema")
+    jsonschema.validate(json.loads(payload.model_dump_json()), schema)
+
+
 def test_without_estimation_the_state_block_is_the_latest_odometry_and_no_relpose() -> None:
     est = _estimation(EstimationSection())
     est.sensor(_odo(0.0, vx=0.2), 0.0)
@@ -96,7 +130,7 @@ def test_fresh_onboard_distances_become_range_samples_repeats_do_not() -> None:
         "onboard", 3, 2.5, None, None)  # fmt: skip
     assert est.sensor(OnboardDistance(0.1, 3, 2.5, False, 20), 0.1) is None
     assert est.counters["onboard_distances"] == 1
-    assert est.rejected == {"untracked": 1}  # no state block from peer 3: not fused
+    assert est.rejected == {"no-state": 1}  # no state block from peer 3: not fused
 
 
 class _SensorRadio(_Radio):

@@ -86,9 +86,10 @@ class RejectReason(StrEnum):
     DEGENERATE = "degenerate"
     #: Our own odometry is not known yet.
     NO_ODOMETRY = "no-odometry"
-    #: The neighbour has not shared its state (velocity, yaw rate, height) yet.
+    #: No filter for this neighbour yet: it has not shared its state (velocity, yaw rate,
+    #: height) since it was last tracked, if ever.
     NO_STATE = "no-state"
-    #: No filter for this neighbour (it is not tracked, e.g. the track table is full).
+    #: No filter for this neighbour, and none can start: the track table is full.
     UNTRACKED = "untracked"
 
 
@@ -114,6 +115,36 @@ class TrackStarted:
     peer: int
 
 
+class ResetReason(StrEnum):
+    """Why a neighbour's filter started over (at P0) without being dropped."""
+
+    #: Longer than ``max_gap_s`` since the filter was last predicted: not integrated.
+    GAP = "gap"
+    #: Its state or covariance stopped being finite numbers.
+    NON_FINITE = "non-finite"
+
+
+@dataclass(frozen=True, slots=True)
+class TrackReset:
+    """A neighbour's filter started over at P0 (the track and its neighbour stay)."""
+
+    t: float
+    peer: int
+    reason: ResetReason
+
+
+@dataclass(frozen=True, slots=True)
+class StateRejected:
+    """Odometry, ours or a neighbour's shared state, was not finite or physically plausible.
+
+    It is ignored; a tracked neighbour's held velocity and yaw rate become zero.
+    """
+
+    t: float
+    #: The neighbour whose state it was; None for our own odometry.
+    peer: int | None
+
+
 class DropReason(StrEnum):
     """Why a neighbour's filter was removed."""
 
@@ -132,4 +163,6 @@ class TrackDropped:
     reason: DropReason
 
 
-EstimationEvent = PoseUpdated | DistanceRejected | TrackStarted | TrackDropped
+EstimationEvent = (
+    PoseUpdated | DistanceRejected | TrackStarted | TrackDropped | TrackReset | StateRejected
+)

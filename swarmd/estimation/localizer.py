@@ -25,12 +25,27 @@ for a control loop, without changing it.
 Inputs are held between calls (zero-order hold): every new input first predicts
 the filters it affects up to ``now`` with the inputs valid until then, so the
 estimates integrate exactly what was known when. A filter is created on the
-neighbour's first state block; distances before it (or before our own first
-odometry) are rejected with a reason.
+neighbour's first state block; distances before it (``no-state``) or before our
+own first odometry (``no-odometry``) are rejected with a reason.
+
+A neighbour's velocity and yaw rate are held only while they are fresh: a message
+without a state block from a tracked neighbour (its node stops sharing when its
+odometry goes stale), an implausible state, or a held state older than
+``peer_state_max_age_s`` make them zero from then on (its height is kept), so a
+neighbour that stopped reporting is not integrated flying off for ever.
+
+Odometry, ours and the neighbours', is validated here (:func:`plausible_state`:
+finite, speed at most ``max_speed_m_s``, yaw rate at most ``max_yaw_rate_rad_s``,
+height within ``max_height_m``); one absurd sample would otherwise poison a
+covariance for good. A filter whose state or covariance still stops being finite,
+or that was not predicted for ``max_gap_s``, starts over at P0
+(:class:`~swarmd.estimation.events.TrackReset`, counted in
+:attr:`RelativeLocalizer.resets`).
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -46,7 +61,10 @@ from swarmd.estimation.events import (
     RejectReason,
     RelativeInputs,
     RelativePose,
+    ResetReason,
+    StateRejected,
     TrackDropped,
+    TrackReset,
     TrackStarted,
 )
 from swarmd.mac.events import DistanceMeasured, NeighborExpired, RangingEvent
@@ -65,10 +83,25 @@ class LocalizerConfig:
     #: Variances of x, y (m^2) and yaw (rad^2) of a filter started from a known prior
     #: (a take-off layout measured to about 0.1 m and 0.1 rad).
     prior_variances: tuple[float, float, float] = (0.01, 0.01, 0.01)
+    #: A neighbour's shared velocity and yaw rate are held this long at most, s (then
+    #: zero, height kept): several message periods, so that a lost message or two is
+    #: bridged, but not a neighbour that stopped sharing.
+    peer_state_max_age_s: float = 1.0
+    #: Odometry beyond these is refused as implausible (:func:`plausible_state`): the
+    #: horizontal speed, m/s; the yaw rate, rad/s (20 rad/s is about 1150 deg/s, most
+    #: of a flight gyro's range); the height's magnitude, m.
+    max_speed_m_s: float = 20.0
+    max_yaw_rate_rad_s: float = 20.0
+    max_height_m: float = 1000.0
 
     def __post_init__(self) -> None:
-        if not (self.hold_time_s > 0.0 and math.isfinite(self.hold_time_s)):
-            raise ValueError(f"hold_time_s must be positive and finite, got {self.hold_time_s!r}")
+        for name in (
+            "hold_time_s", "peer_state_max_age_s", "max_speed_m_s", "max_yaw_rate_rad_s",
+            "max_height_m",
+        ):  # fmt: skip
+            value = getattr(self, name)
+            if not (value > 0.0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
         if self.max_tracks < 1:
             raise ValueError(f"max_tracks must be >= 1, got {self.max_tracks!r}")
         if len(self.prior_variances) != 3 or not all(
@@ -78,17 +111,39 @@ class LocalizerConfig:
                              f"{self.prior_variances!r}")  # fmt: skip
 
 
+def plausible_state(state: SenderState, config: LocalizerConfig) -> bool:
+    """Finite, and within the config's speed, yaw-rate and height bounds."""
+    vx, vy, r, h = state
+    return (
+        math.hypot(vx, vy) <= config.max_speed_m_s  # NaN compares False; inf is too fast
+        and abs(r) <= config.max_yaw_rate_rad_s
+        and abs(h) <= config.max_height_m
+    )
+
+
 class _Track:
     """One neighbour: its filter, its latest shared state, when it was last heard."""
 
-    __slots__ = ("ekf", "heard", "inputs", "state")
+    __slots__ = ("ekf", "heard", "inputs", "state", "state_at")
 
     def __init__(self, ekf: RelativeEKF, state: SenderState, now: float) -> None:
         self.ekf = ekf
+        #: The neighbour's state as held: its velocity and yaw rate zero once stale.
         self.state = state
+        #: When the neighbour's state was last shared.
+        self.state_at = now
         self.heard = now
         #: Our odometry and the neighbour's, as the filter's input vector.
         self.inputs = STILL
+
+    def stop_peer(self) -> None:
+        """Hold the neighbour still from now (no fresh state): zero velocity, same height."""
+        state = self.state
+        if state.vx or state.vy or state.yaw_rate:
+            self.state = SenderState(0.0, 0.0, 0.0, state.height)
+        inputs = self.inputs
+        if inputs.peer_vx or inputs.peer_vy or inputs.peer_yaw_rate:
+            self.inputs = inputs._replace(peer_vx=0.0, peer_vy=0.0, peer_yaw_rate=0.0)
 
 
 class RelativeLocalizer:
@@ -111,6 +166,8 @@ class RelativeLocalizer:
         self._tracks: dict[int, _Track] = {}
         #: Neighbours' states not tracked because ``max_tracks`` filters were running.
         self.refused_full = 0
+        #: Filters started over at P0, by :class:`~swarmd.estimation.events.ResetReason`.
+        self.resets: dict[str, int] = {}
         self._own: SenderState | None = None
         #: Sums of our odometry (vx, vy, yaw rate, samples) since the last shared state.
         self._since_shared = [0.0, 0.0, 0.0, 0]
@@ -161,7 +218,14 @@ class RelativeLocalizer:
             return None
         if now is None or now <= track.ekf.t:
             return track.ekf.pose()
-        return track.ekf.extrapolate(track.inputs, now)
+        ahead = copy.copy(track.ekf)
+        inputs = track.inputs
+        expires = track.state_at + self.config.peer_state_max_age_s
+        if now > expires and inputs[3:] != STILL[3:]:
+            ahead.predict(inputs, expires)
+            inputs = inputs._replace(peer_vx=0.0, peer_vy=0.0, peer_yaw_rate=0.0)
+        ahead.predict(inputs, now)
+        return ahead.pose()
 
     def poses(self, now: float | None = None) -> Iterator[RelativePose]:
         """Every tracked neighbour's estimate (see :meth:`pose`), by ascending address."""
@@ -173,32 +237,55 @@ class RelativeLocalizer:
     # -- inputs ------------------------------------------------------------------------------
 
     def odometry(self, own: SenderState, now: float) -> list[EstimationEvent]:
-        """Our own odometry at ``now``: every filter integrates up to now, then holds it."""
+        """Our own odometry at ``now``: every filter integrates up to now, then holds it.
+
+        An implausible sample is ignored (the previous one stays held).
+        """
+        if not plausible_state(own, self.config):
+            return [StateRejected(now, None)]
         self._own = own
         acc = self._since_shared
         acc[0] += own.vx
         acc[1] += own.vy
         acc[2] += own.yaw_rate
         acc[3] += 1
+        out: list[EstimationEvent] = []
         for track in self._tracks.values():
-            ekf = track.ekf
-            ekf.predict(track.inputs, now)
+            self._predict(track, now, out)
             peer = track.state
             track.inputs = RelativeInputs(
                 own.vx, own.vy, own.yaw_rate, peer.vx, peer.vy, peer.yaw_rate
             )
-        return []
+        return out
 
     def receive(self, msg: RangingMessage, now: float) -> list[EstimationEvent]:
-        """A neighbour's message: its state block (if any) is its odometry at ``now``."""
-        if msg.state is None:
-            return []
-        return self.peer_odometry(msg.src, msg.state, now)
+        """A neighbour's message: its state block (if any) is its odometry at ``now``.
+
+        Without one, a tracked neighbour is held still from ``now``: its node shares
+        no state when its odometry is stale, and its last velocity is no longer news.
+        """
+        if msg.state is not None:
+            return self.peer_odometry(msg.src, msg.state, now)
+        track = self._tracks.get(msg.src)
+        out: list[EstimationEvent] = []
+        if track is not None:
+            self._predict(track, now, out)
+            track.stop_peer()
+        return out
 
     def peer_odometry(self, peer: int, state: SenderState, now: float) -> list[EstimationEvent]:
-        """``peer``'s shared velocity, yaw rate and height at ``now``; its filter starts here."""
+        """``peer``'s shared velocity, yaw rate and height at ``now``; its filter starts here.
+
+        An implausible state is refused; a tracked neighbour is then held still.
+        """
         track = self._tracks.get(peer)
         out: list[EstimationEvent] = []
+        if not plausible_state(state, self.config):
+            out.append(StateRejected(now, peer))
+            if track is not None:
+                self._predict(track, now, out)
+                track.stop_peer()
+            return out
         if track is None:
             if len(self._tracks) >= self.config.max_tracks:
                 self.refused_full += 1
@@ -214,9 +301,10 @@ class RelativeLocalizer:
             track = self._tracks[peer] = _Track(ekf, state, now)
             out.append(TrackStarted(now, peer))
         else:
-            track.ekf.predict(track.inputs, now)
+            self._predict(track, now, out)
             track.state = state
             track.heard = now
+        track.state_at = now
         own = self._own
         if own is not None:
             track.inputs = RelativeInputs(
@@ -225,22 +313,40 @@ class RelativeLocalizer:
         return out
 
     def distance(self, peer: int, distance_m: float, now: float) -> PoseUpdated | DistanceRejected:
-        """Fuse a distance to ``peer`` measured at ``now`` (with both latest heights)."""
+        """Fuse a distance to ``peer`` measured at ``now`` (with both latest heights).
+
+        A filter reset on the way is counted in :attr:`resets` (:meth:`handle_event`
+        also returns it).
+        """
+        return self._distance(peer, distance_m, now, [])
+
+    def _distance(
+        self, peer: int, distance_m: float, now: float, out: list[EstimationEvent]
+    ) -> PoseUpdated | DistanceRejected:
         track = self._tracks.get(peer)
         if track is None:
-            return DistanceRejected(now, peer, RejectReason.UNTRACKED)
+            full = len(self._tracks) >= self.config.max_tracks
+            return DistanceRejected(
+                now, peer, RejectReason.UNTRACKED if full else RejectReason.NO_STATE
+            )
         own = self._own
         if own is None:
             return DistanceRejected(now, peer, RejectReason.NO_ODOMETRY)
         track.heard = now
-        ekf = track.ekf
-        ekf.predict(track.inputs, now)
-        return ekf.update(distance_m, own.height, track.state.height, now)
+        self._predict(track, now, out)
+        result = track.ekf.update(distance_m, own.height, track.state.height, now)
+        if not track.ekf.is_finite():  # not seen with plausible inputs; never kept
+            self._reset(track, now, ResetReason.NON_FINITE, out)
+            return DistanceRejected(now, peer, RejectReason.DEGENERATE)
+        return result
 
     def handle_event(self, event: RangingEvent) -> list[EstimationEvent]:
         """Translate one of the ranging core's events (others are ignored)."""
         if isinstance(event, DistanceMeasured):
-            return [self.distance(event.peer, event.distance_m, event.t)]
+            out: list[EstimationEvent] = []
+            result = self._distance(event.peer, event.distance_m, event.t, out)
+            out.append(result)
+            return out
         if isinstance(event, NeighborExpired):
             return self._drop(event.peer, event.t, DropReason.EXPIRED)
         return []
@@ -260,6 +366,35 @@ class RelativeLocalizer:
         for peer in [p for p, t in self._tracks.items() if t.heard <= limit]:
             out.extend(self._drop(peer, now, DropReason.SILENT))
         return out
+
+    # -- prediction --------------------------------------------------------------------------
+
+    def _predict(self, track: _Track, now: float, out: list[EstimationEvent]) -> None:
+        """The track's filter up to ``now``, the neighbour held still once its state is stale."""
+        ekf = track.ekf
+        if now > ekf.t:
+            expires = track.state_at + self.config.peer_state_max_age_s
+            if now > expires and track.inputs[3:] != STILL[3:]:
+                if not ekf.predict(track.inputs, expires):
+                    self._count_reset(track, expires, ResetReason.GAP, out)
+                track.stop_peer()
+            if not ekf.predict(track.inputs, now):
+                self._count_reset(track, now, ResetReason.GAP, out)
+        if not ekf.is_finite():
+            self._reset(track, now, ResetReason.NON_FINITE, out)
+
+    def _reset(
+        self, track: _Track, now: float, reason: ResetReason, out: list[EstimationEvent]
+    ) -> None:
+        """Start the track's filter over at zero with P0 (nothing of a broken one is kept)."""
+        track.ekf.reinitialise(max(now, track.ekf.t), x=0.0, y=0.0, yaw=0.0)
+        self._count_reset(track, now, reason, out)
+
+    def _count_reset(
+        self, track: _Track, now: float, reason: ResetReason, out: list[EstimationEvent]
+    ) -> None:
+        self.resets[reason.value] = self.resets.get(reason.value, 0) + 1
+        out.append(TrackReset(now, track.ekf.peer, reason))
 
     def _drop(self, peer: int, now: float, reason: DropReason) -> list[EstimationEvent]:
         if self._tracks.pop(peer, None) is None:

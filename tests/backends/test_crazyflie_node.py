@@ -115,7 +115,7 @@ async def test_onboard_mode_fuses_the_firmwares_distances_with_the_neighbours_st
         await _run(node, fused)
         status = node.status().counters["estimation"]
         assert status["tracked"] == [2] and status["neighbor_states"] >= 1
-        assert status["rejected"].get("untracked", 0) <= 1  # at most one before the first state
+        assert status["rejected"].get("no-state", 0) <= 1  # at most one before the first state
         assert node.estimation is not None and node.estimation.localizer is not None
         assert node.estimation.localizer.peer_state(2) == neighbour
         relpose = [json.loads(p) for p in session.entities["swarmd/demo/3/relpose"].puts]

@@ -11,7 +11,10 @@ from swarmd.estimation.events import (
     DropReason,
     PoseUpdated,
     RejectReason,
+    ResetReason,
+    StateRejected,
     TrackDropped,
+    TrackReset,
     TrackStarted,
 )
 from swarmd.estimation.localizer import LocalizerConfig, RelativeLocalizer
@@ -52,7 +55,7 @@ def test_a_track_starts_on_the_first_state_block_only() -> None:
 def test_distances_need_a_track_and_our_own_odometry() -> None:
     loc = RelativeLocalizer()
     out = loc.handle_event(measured(3, 2.0, 0.0))
-    assert out == [DistanceRejected(0.0, 3, RejectReason.UNTRACKED)]
+    assert out == [DistanceRejected(0.0, 3, RejectReason.NO_STATE)]  # no state block yet
     loc.receive(msg(3, 1), 0.0)
     assert loc.distance(3, 2.0, 0.1) == DistanceRejected(0.1, 3, RejectReason.NO_ODOMETRY)
     loc.odometry(OWN, 0.2)
@@ -131,6 +134,10 @@ def test_no_more_tracks_than_the_limit() -> None:
         loc.receive(msg(peer, 1), 0.0)
     assert loc.peers == (3, 4)
     assert loc.distance(5, 1.0, 0.1) == DistanceRejected(0.1, 5, RejectReason.UNTRACKED)
+    # Once a filter is free again, 5 is only waiting for its next state block.
+    loc.handle_event(NeighborExpired(0.2, 3))
+    assert loc.distance(5, 1.0, 0.3) == DistanceRejected(0.3, 5, RejectReason.NO_STATE)
+    assert loc.receive(msg(5, 2), 0.4) == [TrackStarted(0.4, 5)]
 
 
 def test_the_shared_state_is_the_mean_odometry_since_the_last_message() -> None:
@@ -172,3 +179,94 @@ def test_a_state_from_elsewhere_is_the_same_input_as_a_message_state_block() -> 
     # A later state replaces the held one in both the same way.
     assert by_state.peer_odometry(5, STILL_AT, 0.5) == []
     assert by_state.peer_state(5) == STILL_AT
+
+
+def test_a_neighbour_that_stops_sharing_its_state_is_held_still_not_flown_off() -> None:
+    """It moved sideways at 1 m/s, then stopped and sends messages without a state block.
+
+    The last velocity was integrated for ever: 2.44 m off after 3 s; now it holds (2, 0).
+    """
+    loc = RelativeLocalizer(priors={2: (2.0, 0.0, 0.0)})
+    loc.odometry(OWN, 0.0)
+    loc.peer_odometry(2, SenderState(0.0, 1.0, 0.0, 1.5), 0.0)
+    loc.odometry(OWN, 0.0)
+    assert loc.receive(msg(2, 1, state=None), 0.01) == []
+    # Predicted up to the message with the held velocity, then still; height kept.
+    assert loc.peer_state(2) == SenderState(0.0, 0.0, 0.0, 1.5)
+    after = loc.pose(2, 0.01)
+    assert after is not None and after.y == pytest.approx(0.01)
+    for k in range(2, 301):
+        t = k * 0.01
+        loc.odometry(OWN, t)
+        loc.receive(msg(2, k, state=None), t)
+        if k % 5 == 0:
+            loc.distance(2, math.sqrt(4.25), t)
+    pose = loc.pose(2, 3.0)
+    assert pose is not None and math.hypot(pose.x - 2.0, pose.y) < 0.02
+
+
+def test_a_stale_peer_state_is_held_for_peer_state_max_age_only() -> None:
+    """No message at all after the state: its velocity counts for 0.5 s, then zero."""
+    loc = RelativeLocalizer(LocalizerConfig(peer_state_max_age_s=0.5), priors={2: (2.0, 0.0, 0.0)})
+    loc.odometry(OWN, 0.0)
+    loc.peer_odometry(2, SenderState(0.0, 1.0, 0.0, 1.5), 0.0)
+    # Reading ahead already stops at the bound (without changing the filter)...
+    assert loc.pose(2, 2.0).y == pytest.approx(0.5)  # type: ignore[union-attr]
+    assert loc.peer_state(2) == SenderState(0.0, 1.0, 0.0, 1.5)
+    # ...and so do the inputs, whatever the call rate.
+    for k in range(1, 21):
+        loc.odometry(OWN, 0.1 * k)
+    pose = loc.pose(2)
+    assert pose is not None and pose.y == pytest.approx(0.5) and pose.t == pytest.approx(2.0)
+    assert loc.peer_state(2) == SenderState(0.0, 0.0, 0.0, 1.5)
+    # A fresh state moves it again.
+    loc.peer_odometry(2, SenderState(0.0, -1.0, 0.0, 1.5), 2.0)
+    assert loc.pose(2, 2.25).y == pytest.approx(0.25)  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [SenderState(1e200, 0.0, 0.0, 1.0), SenderState(0.0, math.nan, 0.0, 1.0),
+     SenderState(15.0, 15.0, 0.0, 1.0), SenderState(0.0, 0.0, 25.0, 1.0),
+     SenderState(0.0, 0.0, 0.0, math.inf), SenderState(0.0, 0.0, 0.0, -2000.0)],
+)  # fmt: skip
+def test_implausible_odometry_is_refused_and_never_reaches_a_filter(bad: SenderState) -> None:
+    """vx = 1e200 once made P NaN for good: every later distance degenerate, cov null."""
+    loc = RelativeLocalizer(priors={2: (2.0, 0.0, 0.0)})
+    loc.odometry(OWN, 0.0)
+    loc.peer_odometry(2, SenderState(0.1, 0.0, 0.0, 1.0), 0.0)
+    assert loc.odometry(bad, 0.01) == [StateRejected(0.01, None)]
+    assert loc.own_state == OWN
+    # A neighbour's implausible state: refused, and it is held still from then on.
+    assert loc.peer_odometry(2, bad, 0.02) == [StateRejected(0.02, 2)]
+    assert loc.peer_state(2) == SenderState(0.0, 0.0, 0.0, 1.0)
+    assert loc.peer_odometry(3, bad, 0.02) == [StateRejected(0.02, 3)]
+    assert loc.peers == (2,)
+    for k in range(1, 21):
+        t = 0.02 + 0.05 * k
+        loc.odometry(OWN, t)
+        loc.peer_odometry(2, SenderState(0.0, 0.0, 0.0, 1.0), t)
+        assert isinstance(loc.distance(2, 2.0, t), PoseUpdated)
+    pose = loc.pose(2)
+    assert pose is not None and all(map(math.isfinite, (pose.x, pose.y, pose.yaw, *pose.cov)))
+    assert pose.x == pytest.approx(2.0, abs=0.01) and loc.resets == {}
+
+
+def test_a_filter_that_goes_non_finite_or_unpredicted_too_long_starts_over() -> None:
+    loc = RelativeLocalizer(priors={2: (2.0, 0.0, 0.0)})
+    loc.odometry(OWN, 0.0)
+    loc.peer_odometry(2, STILL_AT, 0.0)
+    loc._tracks[2].ekf.p11 = math.nan  # whatever the cause
+    out = loc.odometry(OWN, 0.1)
+    assert out == [TrackReset(0.1, 2, ResetReason.NON_FINITE)]
+    pose = loc.pose(2)
+    assert pose is not None and (pose.x, pose.y, pose.yaw) == (0.0, 0.0, 0.0)
+    assert pose.cov == (10.0, 0.0, 0.0, 10.0, 0.0, 0.1)
+    # The next distance re-seeds it at the measured range, the one after is fused.
+    first = loc.distance(2, math.sqrt(4.25), 0.2)
+    assert isinstance(first, DistanceRejected) and first.reseeded
+    assert isinstance(loc.distance(2, math.sqrt(4.25), 0.3), PoseUpdated)
+    # Not predicted for longer than max_gap_s (5 s): started over, the estimate kept.
+    (reset, fused) = loc.handle_event(measured(2, 2.0, 6.0))
+    assert reset == TrackReset(6.0, 2, ResetReason.GAP) and isinstance(fused, PoseUpdated)
+    assert loc.resets == {"non-finite": 1, "gap": 1}
