@@ -190,11 +190,12 @@ async def test_a_node_shares_its_odometry_and_publishes_relpose_of_its_neighbour
     assert 10 <= len(puts) <= 16  # 10 Hz for 1.5 s
     last = RelposePayload.model_validate_json(puts[-1])
     assert [e.peer for e in last.peers] == [2]
-    # Neither moves: the zero start has no gradient; the first distance (3 m, level)
-    # re-seeds the estimate 3 m along +x, and the next ones are fused there (the bearing
-    # stays unobservable: only the world's manoeuvre resolves it, test_e2e_estimation).
+    # Neither moves: the zero start has no gradient; after five degenerate distances the
+    # sixth (3 m, level) re-seeds the estimate 3 m along +x, and the next ones are fused
+    # there (the bearing stays unobservable: the world's manoeuvre resolves it,
+    # test_e2e_estimation).
     status = node.status().counters["estimation"]
-    assert status["tracked"] == [2] and status["rejected"] == {"degenerate": 1}
+    assert status["tracked"] == [2] and status["rejected"] == {"degenerate": 6}
     assert status["reseeded"] == 1 and status["fused"] > 5
     assert status["odometry"] >= 15  # 20 Hz for 1.5 s, on a loaded machine
 

@@ -37,9 +37,10 @@ Choices the paper leaves open, and why:
   below us (at the start, the paper's zero estimate), ``H`` is near zero and a
   linearised update overshoots; such distances are rejected (``min_gradient``,
   ``degenerate``). Nothing moves an estimate out of that cone while the pair
-  hovers, so when the distance clearly says the neighbour is outside it, the
-  estimate is re-seeded at the distance's horizontal radius along its bearing
-  (+x from zero) with the horizontal covariance back at P0 (``reseeded``).
+  hovers, so after ``max_rejections`` of them in a row, when the distance clearly
+  says the neighbour is outside it, the estimate is re-seeded at the distance's
+  horizontal radius along its bearing (+x from zero) with the horizontal
+  covariance back at P0 (``reseeded``).
 * **Outliers.** The paper median-filters raw UWB distances before the EKF
   (§VII-A). Here the filter gates on the normalised innovation instead:
   a distance whose innovation exceeds ``gate_sigma`` standard deviations of its
@@ -170,6 +171,7 @@ class RelativeEKF:
         "_qv2",
         "_r2",
         "_rejections",
+        "_stuck",
         "config",
         "p00",
         "p01",
@@ -215,6 +217,8 @@ class RelativeEKF:
         self._max_rejections = cfg.max_rejections
         self._min_gradient2 = cfg.min_gradient**2
         self._rejections = 0
+        #: Degenerate distances in a row.
+        self._stuck = 0
 
     # -- reading -----------------------------------------------------------------------------
 
@@ -284,6 +288,7 @@ class RelativeEKF:
         self.p00, self.p01, self.p02, self.p11, self.p12, self.p22 = (
             p0[0], 0.0, 0.0, p0[1], 0.0, p0[2])  # fmt: skip
         self._rejections = 0
+        self._stuck = 0
 
     def is_finite(self) -> bool:
         """State and covariance are all finite (one sum: NaN and inf propagate through it).
@@ -388,8 +393,10 @@ class RelativeEKF:
             and self._rejections < self._max_rejections
         ):
             self._rejections += 1
+            self._stuck = 0
             return DistanceRejected(t, self.peer, RejectReason.GATED, innovation)
         self._rejections = 0
+        self._stuck = 0
         k0 = u0 / spread
         k1 = u1 / spread
         k2 = u2 / spread
@@ -427,18 +434,22 @@ class RelativeEKF:
     def _degenerate(
         self, distance_m: float, dh: float, horizontal2: float, innovation: float
     ) -> DistanceRejected:
-        """No gradient at the estimate; re-seed it if the distance says it is far off.
+        """No gradient at the estimate; re-seed it if it is stuck and the distance says far off.
 
         Inside the cone nothing moves the estimate out while the pair hovers, so
-        every distance would be rejected for good. When the distance clearly puts
+        every distance would be rejected for good. After ``max_rejections`` of them
+        in a row (a moving pair leaves the cone by itself within a few steps, with
+        the information the filter has gathered), when the distance clearly puts
         the neighbour outside the cone (``rho = sqrt(d^2 - dh^2)`` at least twice the
         cone's radius, and ``d^2 - dh^2`` over three standard deviations of its noise,
         ``2 d r_distance``), the estimate is moved to radius ``rho`` along its bearing
         (+x if it has none) with the horizontal covariance back at P0.
         """
         rho2 = distance_m * distance_m - dh * dh
+        self._stuck += 1
         reseed = (
-            rho2 >= 4.0 * self._min_gradient2 * distance_m * distance_m
+            self._stuck > self._max_rejections
+            and rho2 >= 4.0 * self._min_gradient2 * distance_m * distance_m
             and rho2 > 6.0 * distance_m * self.config.r_distance
         )
         if reseed:
@@ -451,6 +462,7 @@ class RelativeEKF:
             p0 = self.config.p0
             self.p00, self.p01, self.p02, self.p11, self.p12 = p0[0], 0.0, 0.0, p0[1], 0.0
             self._rejections = 0
+            self._stuck = 0
         return DistanceRejected(
             self.t, self.peer, RejectReason.DEGENERATE, innovation, reseeded=reseed
         )

@@ -232,13 +232,17 @@ def test_no_update_while_the_neighbour_is_predicted_and_measured_straight_above(
     """The paper's zero initial estimate: H is zero or undefined, the distance is skipped.
 
     The distance (2.05 m, 0 or 2 m of height difference) does not clearly put the
-    neighbour elsewhere at 2 m above, so nothing moves; level, it re-seeds the estimate.
+    neighbour elsewhere at 2 m above, so nothing moves; level, after max_rejections (5)
+    in a row, the sixth re-seeds the estimate.
     """
     ekf = RelativeEKF(2, 0.0)
     out = ekf.update(2.05, 1.0, peer_height, 0.0)
     assert isinstance(out, DistanceRejected) and out.reason is RejectReason.DEGENERATE
     if peer_height == 1.0:
-        assert out.reseeded and (ekf.x, ekf.y) == (2.05, 0.0)
+        outs = [ekf.update(2.05, 1.0, peer_height, 0.0) for _ in range(5)]
+        assert all(isinstance(o, DistanceRejected) for o in outs)
+        assert [o.reseeded for o in (out, *outs)] == [False] * 5 + [True]  # type: ignore[union-attr]
+        assert (ekf.x, ekf.y) == (2.05, 0.0)
         return
     assert not out.reseeded and (ekf.x, ekf.y) == (0.0, 0.0)
     ekf.predict(U, 0.01)  # 1 cm of relative motion: still almost straight above
@@ -252,7 +256,8 @@ def test_no_update_while_the_neighbour_is_predicted_and_measured_straight_above(
 def test_an_estimate_stuck_in_the_no_gradient_cone_is_reseeded_at_the_measured_range() -> None:
     """1 m height difference, estimate 5 cm off, truth 2 m ahead, nobody moves (20 Hz, 60 s).
 
-    Without the re-seed, all 1200 distances were rejected and the estimate stayed put.
+    Without the re-seed, all 1200 distances were rejected and the estimate stayed put;
+    now the sixth in a row (after max_rejections) re-seeds it.
     """
     cov = Covariance3(0.5, 0.1, 0.02, 0.4, 0.03, 0.05)
     ekf = RelativeEKF(2, 0.0, x=0.05, y=0.0, yaw=0.2, cov=cov)
@@ -261,13 +266,15 @@ def test_an_estimate_stuck_in_the_no_gradient_cone_is_reseeded_at_the_measured_r
     for k in range(1, 1201):
         ekf.predict(RelativeInputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), 0.05 * k)
         outcomes.append(ekf.update(d, 0.5, 1.5, 0.05 * k))
-    first = outcomes[0]
-    assert isinstance(first, DistanceRejected) and first.reason is RejectReason.DEGENERATE
-    assert first.reseeded and first.innovation_m == pytest.approx(d - math.hypot(0.05, 1.0))
-    assert all(isinstance(o, PoseUpdated) for o in outcomes[1:])
+    stuck = outcomes[:6]
+    assert all(isinstance(o, DistanceRejected) and o.reason is RejectReason.DEGENERATE
+               for o in stuck)  # fmt: skip
+    assert [o.reseeded for o in stuck] == [False] * 5 + [True]  # type: ignore[union-attr]
+    assert stuck[5].innovation_m == pytest.approx(d - math.hypot(0.05, 1.0))
+    assert all(isinstance(o, PoseUpdated) for o in outcomes[6:])
     assert (ekf.x, ekf.y) == pytest.approx((2.0, 0.0), abs=1e-9)
     # Right after the re-seed: the horizontal covariance is P0's, yaw's is kept.
-    again = RelativeEKF(2, 0.0, x=0.0, y=-0.03, yaw=0.2, cov=cov)
+    again = RelativeEKF(2, 0.0, EkfConfig(max_rejections=0), x=0.0, y=-0.03, yaw=0.2, cov=cov)
     out = again.update(d, 0.5, 1.5, 0.0)
     assert isinstance(out, DistanceRejected) and out.reseeded
     assert (again.x, again.y) == pytest.approx((0.0, -2.0))  # along the estimate's bearing

@@ -262,9 +262,9 @@ def test_a_filter_that_goes_non_finite_or_unpredicted_too_long_starts_over() -> 
     pose = loc.pose(2)
     assert pose is not None and (pose.x, pose.y, pose.yaw) == (0.0, 0.0, 0.0)
     assert pose.cov == (10.0, 0.0, 0.0, 10.0, 0.0, 0.1)
-    # The next distance re-seeds it at the measured range, the one after is fused.
-    first = loc.distance(2, math.sqrt(4.25), 0.2)
-    assert isinstance(first, DistanceRejected) and first.reseeded
+    # Distances re-seed it at the measured range (the sixth in a row), then are fused.
+    stuck = [loc.distance(2, math.sqrt(4.25), 0.2) for _ in range(6)]
+    assert [getattr(o, "reseeded", None) for o in stuck] == [False] * 5 + [True]
     assert isinstance(loc.distance(2, math.sqrt(4.25), 0.3), PoseUpdated)
     # Not predicted for longer than max_gap_s (5 s): started over, the estimate kept.
     (reset, fused) = loc.handle_event(measured(2, 2.0, 6.0))
