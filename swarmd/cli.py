@@ -305,13 +305,16 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
         configs.append(_load_config(NodeConfig, args, overrides))
     try:
         check_shared_process(configs)
-        # Every backend checks its options now, before zenoh waits for a router.
-        for config in configs:
-            load_backend(config.node.backend).check_config(
-                config.backends.get(config.node.backend, {})
-            )
     except ValueError as exc:
         raise InputError(str(exc)) from exc
+    # Every backend section is checked now, before zenoh waits for a router: the one in
+    # use, and the others, whose typos would otherwise wait for the day they are used.
+    for config in configs:
+        for name in {config.node.backend, *config.backends}:
+            try:
+                load_backend(name).check_config(config.backends.get(name, {}))
+            except ValueError as exc:
+                raise InputError(f"{args.config or 'configuration'}: {exc}") from exc
     if args.check:
         for config in configs:
             _check_zenoh(config.zenoh)
@@ -372,12 +375,12 @@ def _viewer(args: argparse.Namespace) -> tuple[list[str], str, dict[str, Any]]:
     """A viewer's endpoints, swarm and zenoh settings: ``--config`` and env, then flags."""
     from swarmd.config import ConfigError, ViewerConfig
 
-    viewer = _load_config(ViewerConfig, args, {})
+    viewer = _load_config(ViewerConfig, args, _zenoh_overrides(args))  # --connect checked too
     try:
         settings = viewer.client_settings()
     except ConfigError as exc:
         raise InputError(str(exc)) from exc
-    return args.connect or viewer.zenoh.connect, args.swarm or viewer.swarm, settings
+    return viewer.zenoh.connect, args.swarm or viewer.swarm, settings
 
 
 def cmd_watch(args: argparse.Namespace, out: TextIO) -> int:

@@ -20,9 +20,17 @@ import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Final, Literal, TypeVar
+from typing import Annotated, Any, Final, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, FilePath, ValidationError, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    FilePath,
+    ValidationError,
+    model_validator,
+)
 
 from swarmd.access import access_control
 from swarmd.estimation.ekf import EkfConfig
@@ -36,6 +44,7 @@ from swarmd.sim.scenario import (
     ScheduleSection,
     TdmaSection,
     format_validation_error,
+    primary_error,
     read_toml,
 )
 
@@ -64,13 +73,41 @@ class TlsSection(_Strict):
         return self
 
 
+#: Zenoh's link protocols whose address is ``host:port``.
+_HOST_PORT_PROTOCOLS: Final = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+
+
+def check_endpoint(text: str) -> str:
+    """``text`` if it is a zenoh endpoint, ``<protocol>/<address>``; else ValueError.
+
+    Zenoh itself refuses a malformed endpoint only when the session opens, with a
+    multi-line error from its Rust core; checked here, a typo is a configuration
+    error (exit 2: systemd does not restart the node forever) and ``--check`` sees it.
+    """
+    protocol, slash, rest = text.partition("/")
+    address = rest.split("#", 1)[0].split("?", 1)[0]
+    example = "e.g. tcp/192.168.1.10:7447"
+    if not slash or not protocol.replace("-", "").isalnum() or not address:
+        raise ValueError(f"{text!r} is not a zenoh endpoint: <protocol>/<address>, {example}")
+    if protocol in _HOST_PORT_PROTOCOLS:
+        host, colon, port = address.rpartition(":")
+        if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise ValueError(
+                f"{text!r}: a {protocol} endpoint needs host:port (1..65535), {example}"
+            )
+    return text
+
+
+Endpoint = Annotated[str, AfterValidator(check_endpoint)]
+
+
 class ZenohSection(_Strict):
     """How a process joins the zenoh network. Every endpoint is explicit."""
 
     #: "client" connects to routers; "peer" talks to peers directly; "router" (swarmd router).
     mode: Literal["client", "peer", "router"] = "client"
-    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    listen: list[str] = Field(default_factory=list)
+    connect: list[Endpoint] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[Endpoint] = Field(default_factory=list)
     #: Multicast scouting (off: endpoints are explicit).
     multicast_scouting: bool = False
     tls: TlsSection | None = None
@@ -188,8 +225,11 @@ class NodeConfig(_Strict):
     publish: PublishSection = PublishSection()
     auth: AuthSection = AuthSection()
     estimation: EstimationSection = EstimationSection()
-    #: Backend-specific settings (validated by the backend itself).
-    backends: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    #: Backend-specific settings, by backend name (each validated by its backend, the
+    #: unused ones too: a typo in a section for later is found now).
+    backends: dict[Literal["zenoh", "serial", "crazyflie"], dict[str, Any]] = Field(
+        default_factory=dict
+    )
 
     @model_validator(mode="after")
     def _tdma_slots(self) -> NodeConfig:
@@ -328,8 +368,8 @@ class RouterZenohSection(ZenohSection):
     """A router listens, and connects only to the other routers it is told about."""
 
     mode: Literal["client", "peer", "router"] = "router"
-    connect: list[str] = Field(default_factory=list)
-    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[Endpoint] = Field(default_factory=list)
+    listen: list[Endpoint] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     #: ``user:password`` lines: the router refuses sessions that do not match one.
     users_file: FilePath | None = None
     access: AccessSection | None = None
@@ -476,7 +516,7 @@ def load(
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        loc = tuple(str(p) for p in exc.errors()[0]["loc"])
+        loc = tuple(str(p) for p in primary_error(exc)["loc"])
         # A bad value from the environment is named by its variable, not the file.
         culprit = next((v for p, (v, _) in variables.items() if loc[: len(p)] == p), None)
         if culprit is not None and not (overrides and _has_path(overrides, loc)):

@@ -78,7 +78,7 @@ from swarmd.keys import CounterStore, HeardCounters, load_keyring
 from swarmd.mac import wire
 from swarmd.mac.auth import AuthError, Keyring, Verifier, seal
 from swarmd.mac.dstwr import TS_MASK, signed_delta
-from swarmd.mac.events import DistanceMeasured
+from swarmd.mac.events import DistanceMeasured, MessageDropped
 from swarmd.mac.message import SenderState
 from swarmd.mac.ranging import Selection, SwarmRanging, tdma_hears
 from swarmd.mac.schedule import PeriodKind
@@ -98,6 +98,8 @@ _EARLY_S: Final = 1e-6
 _ALIVE_S: Final = 1.0
 #: How often the senders' newest frame counters are saved (a crash forgets at most this).
 _HEARD_SAVE_S: Final = 10.0
+#: At most one "address in use" warning this often, s.
+_ADDRESS_WARNING_S: Final = 60.0
 _LATE_TICKS: Final = round(LATE_TX_S * TICKS_PER_S)
 #: A delayed TX is "at its time" when on air within this of the instant asked for: the
 #: DW3000 schedules in units of 512 ticks (8 ns), ignoring the low 9 bits of the time.
@@ -281,6 +283,7 @@ class Node:
         #: The senders' newest counters, saved every _HEARD_SAVE_S and at stop.
         self._heard: HeardCounters | None = None
         self._next_heard_save = 0.0
+        self._next_address_warning = -math.inf
         self._next_seq: int | None = None
         auth = config.auth
         if auth.enabled and auth.key_file is not None and auth.counter_file is not None:
@@ -672,8 +675,20 @@ class Node:
         for event in self.core.events():
             if isinstance(event, DistanceMeasured):
                 self._unpublished.append((self._wall(), event, rx_arrival))
+            elif isinstance(event, MessageDropped) and event.reason == "own-address":
+                self._warn_address_in_use(now)
             if estimation is not None:
                 estimation.ranging_event(event)
+
+    def _warn_address_in_use(self, now: float) -> None:
+        """A frame from our own address: another node has it (once a minute, on the log)."""
+        if now >= self._next_address_warning:
+            self._next_address_warning = now + _ADDRESS_WARNING_S
+            log.warning(
+                "node %d: another radio sends as address %d in swarm %s; its frames are "
+                "dropped (own-address) and both nodes' neighbours confuse the two",
+                self.address, self.address, self.config.swarm,
+            )  # fmt: skip
 
     def _publish_ranges(self) -> None:
         """Put the distances not yet published, or have them put in the outbox's coming burst."""

@@ -80,6 +80,14 @@ def test_a_bad_value_from_the_environment_names_its_variable() -> None:
         ("[node]\naddress = 1\n[ranging]\nkk = 3\n", "ranging.kk"),
         ('swarm = "a/b"\n[node]\naddress = 1\n', "swarm"),
         ("[node]\n", "node.address"),
+        # A misspelt required field: the typo is named, not the missing field.
+        ("[node]\nadress = 1\n", "node.adress: Extra inputs are not permitted"),
+        ('[node]\naddress = 1\n[zenoh]\nconnect = ["127.0.0.1:7447"]\n', "zenoh.connect.0: '127"),
+        ('[node]\naddress = 1\n[zenoh]\nconnect = ["tcp/localhost"]\n', "needs host:port"),
+        ('[node]\naddress = 1\n[zenoh]\nlisten = ["tcp/0.0.0.0:99999"]\n', "zenoh.listen.0"),
+        ("[node]\naddress = 1\n[backends.serail]\n", "backends.serail: Input should be"),
+        ("[node]\naddress = 1\n[auth]\nenabled = true\n", "auth: enabled needs key_file"),
+        ('[node]\naddress = 1\n[auth]\nkey_file = "/nope/k"\n', "file: '/nope/k'"),
     ],
 )
 def test_bad_values_name_the_field_in_one_line(tmp_path: Path, text: str, field: str) -> None:
@@ -163,7 +171,8 @@ def test_check_validates_without_starting(
 @pytest.mark.parametrize(
     ("backend", "table"),
     [("zenoh", "[backends.zenoh]\ntx_led_s = 0.01\n"),
-     ("crazyflie", '[backends.crazyflie]\nodometry_period_ms = 25\n')],
+     ("crazyflie", '[backends.crazyflie]\nodometry_period_ms = 25\n'),
+     ("zenoh", '[backends.crazyflie]\nurii = "radio://0/80/2M"\n')],  # a section not in use
 )  # fmt: skip
 def test_a_bad_backend_option_exits_2_before_waiting_for_a_router(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], backend: str, table: str
@@ -173,7 +182,8 @@ def test_a_bad_backend_option_exits_2_before_waiting_for_a_router(
     for check in ([], ["--check"]):
         assert main(["run", "--config", str(path), *check]) == 2
         err = capsys.readouterr().err
-        assert f"backends.{backend}" in err and err.count("\n") == 1
+        section = table.split("]")[0].removeprefix("[")
+        assert f"{path}: {section}" in err and err.count("\n") == 1
 
 
 def test_security_settings_reach_zenoh_and_half_settings_are_refused(tmp_path: Path) -> None:
@@ -222,3 +232,22 @@ def test_a_swarm_beyond_the_firmwares_limits_gets_settings_that_let_every_pair_r
     node = NodeConfig.model_validate({"node": {"address": nodes}, **overrides})
     assert node.ranging.selection == selection
     assert node.ranging.max_neighbors == tables
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "--address", "1", "--connect", "bogus"],
+        ["run", "--address", "1", "--connect", "tcp/localhost", "--check"],
+        ["router", "--listen", "tcp/127.0.0.1:99999"],
+        ["watch", "--connect", "127.0.0.1:7447", "--once", "1"],
+    ],
+)
+def test_a_malformed_endpoint_is_a_configuration_error_not_a_zenoh_failure(
+    argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Exit 2 before any session opens (zenoh's own error is a multi-line Rust message)."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "is not a zenoh endpoint" in err or "needs host:port" in err
+    assert err.count("\n") == 1

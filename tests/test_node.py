@@ -306,3 +306,20 @@ def test_neighbours_left_out_in_address_order_are_warned_of_once(
         assert 'ranging.selection = "bus-boarding"' in warnings[0]
     else:
         assert warnings == []  # they are taken in turn
+
+
+def test_frames_from_our_own_address_warn_that_another_node_has_it(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A second node started with the same address: warned of once a minute, frames dropped."""
+    config = NodeConfig.model_validate({"swarm": "t", "node": {"address": 1}})
+    node = Node(config, session=_Session(), backend=_Radio(SwarmRanging(2), queue_wait_s=0.0))
+    twin = SwarmRanging(1)
+    with caplog.at_level("WARNING", logger="swarmd.node"):
+        for i, now in enumerate((0.0, 0.1, 30.0, 61.0)):
+            frame = RxFrame(wire.encode(twin.build_message(now)), rx_ts=1000 * (i + 1))
+            node._handle(frame, now)
+    warnings = [r.getMessage() for r in caplog.records]
+    assert len(warnings) == 2  # at 0 and at 61 s
+    assert "another radio sends as address 1 in swarm t" in warnings[0]
+    assert node.core.counters.dropped == {"own-address": 4}

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_core import ErrorDetails
 
 from swarmd.mac.dstwr import Fidelity
 from swarmd.mac.ranging import (
@@ -297,13 +298,26 @@ class ScenarioError(ValueError):
     """A scenario file that cannot be used; the message is one line naming the field."""
 
 
-def format_validation_error(source: str, exc: ValidationError) -> str:
-    """One line: ``source: field.path: message`` (first error, with a count of the others)."""
+def primary_error(exc: ValidationError) -> ErrorDetails:
+    """The error to show first: a field that does not exist, before the others.
+
+    A misspelt required field gives two errors, "adress: extra" and "address:
+    missing"; the first names the typo, the second only its consequence.
+    """
     errors = exc.errors()
-    first = errors[0]
-    where = ".".join(str(p) for p in first["loc"]) or "(top level)"
-    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-    return f"{source}: {where}: {first['msg']}{more}"
+    return next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
+
+
+def format_validation_error(source: str, exc: ValidationError) -> str:
+    """One line: ``source: field.path: message`` (the primary error, with a count of the others)."""
+    first = primary_error(exc)
+    where = ".".join(str(p) for p in first["loc"] if p != "[key]") or "(top level)"
+    message = first["msg"].removeprefix("Value error, ")
+    if first["type"].startswith("path_"):  # "Path does not point to a file": which path
+        message = f"{message}: {str(first['input'])!r}"
+    count = len(exc.errors())
+    more = f" (and {count - 1} more)" if count > 1 else ""
+    return f"{source}: {where}: {message}{more}"
 
 
 def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:

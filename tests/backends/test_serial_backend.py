@@ -180,7 +180,7 @@ def test_swarmd_run_rejects_bad_serial_options_before_waiting_for_a_router(
     # No router listens on port 1: only a check made before zenoh is opened can return.
     assert cli.main(["run", "--config", str(cfg), "--connect", "tcp/127.0.0.1:1"]) == 2
     err = capsys.readouterr().err
-    assert err == "swarmd run: error: backends.serial: port: Field required (and 1 more)\n"
+    assert err == f"swarmd run: error: {cfg}: backends.serial: port: Field required (and 1 more)\n"
 
 
 def test_the_config_message_carries_the_settings() -> None:
