@@ -30,32 +30,56 @@ _HALF_WRAP: Final = TS_WRAP >> 1
 _EARLY_S: Final = 1e-6
 
 
+#: A reading this far behind the last one is the radio's clock jumping back (a reset, a
+#: glitch), not the jitter of a clock estimate, s.
+BACKWARD_JUMP_S: Final = 0.1
+
+
 class RadioClock:
-    """Unwraps a radio's 40-bit timestamps into seconds, from readings that move forward."""
+    """Unwraps a radio's 40-bit timestamps into seconds, from readings that move forward.
+
+    A clock that jumps back (a counter reset) would leave the seconds behind the
+    schedule built on them, and nothing would be sent until the clock caught up,
+    seconds later. So a reading more than :data:`BACKWARD_JUMP_S` behind shifts the
+    axis instead (``jumps`` counts them): the seconds go on from the last reading,
+    and :meth:`ticks_of` takes the shift back out for the radio.
+    """
 
     def __init__(self) -> None:
         self._base = 0
         self._last: int | None = None
+        #: Ticks added to the radio's readings to keep the seconds continuous.
+        self._shift = 0
+        self.jumps = 0
 
     def read(self, ticks: int) -> float:
         """Seconds of a new clock reading (a reading half a wrap behind the last one wrapped)."""
-        ticks &= TS_MASK
-        if self._last is not None and ticks < self._last - _HALF_WRAP:
+        ticks = (ticks + self._shift) & TS_MASK
+        last = self._last
+        if last is not None:
+            behind = -signed_delta(ticks, last)
+            if behind > BACKWARD_JUMP_S * TICKS_PER_S:
+                self._shift += behind
+                self.jumps += 1
+                ticks = last
+        if last is not None and ticks < last - _HALF_WRAP:
             self._base += TS_WRAP
-        if self._last is None or signed_delta(ticks, self._last) >= 0:
+        if last is None or signed_delta(ticks, last) >= 0:
             self._last = ticks
-        return self.seconds_of(ticks)
+        return self._seconds(ticks)
 
     def seconds_of(self, ticks: int) -> float:
-        """Seconds of a timestamp near the last reading (an RX stamp), without moving it."""
+        """Seconds of a radio timestamp near the last reading (an RX stamp), without moving it."""
+        return self._seconds((ticks + self._shift) & TS_MASK)
+
+    def _seconds(self, shifted: int) -> float:
         last = 0 if self._last is None else self._last
-        delta = signed_delta(ticks, last)
+        delta = signed_delta(shifted, last)
         return (self._base + last + delta) / TICKS_PER_S
 
-    @staticmethod
-    def ticks_of(seconds: float) -> int:
-        """The 40-bit timestamp of ``seconds`` (for a delayed TX)."""
-        return round(seconds * TICKS_PER_S) & TS_MASK
+    def ticks_of(self, seconds: float) -> int:
+        """The radio's 40-bit timestamp at ``seconds`` (for a delayed TX)."""
+        return (round(seconds * TICKS_PER_S) - self._shift) & TS_MASK
 
 
 class NodeTdma:

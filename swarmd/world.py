@@ -139,6 +139,9 @@ LATE_TOLERANCE_S: Final = 0.001
 LINGER_S: Final = 0.004
 #: A soft delayed TX further ahead than this is sent as soon as possible instead, s.
 _SOFT_AHEAD_S: Final = 0.1
+#: Transmissions one node may have scheduled and not yet on air; more are refused "busy"
+#: (a DW3000 holds one; a TDMA node hands over a few slots ahead).
+MAX_PENDING_TX: Final = 16
 #: Where ``age_us`` sits in an air message, and its layout.
 _AGE_OFFSET: Final = 13
 _AGE: Final = struct.Struct("<I")
@@ -598,6 +601,9 @@ class World:
             airtime = self._airtime[psdu] = self.medium.phy.airtime_s(psdu)
         end = start + airtime
         queue = self._scheduled.setdefault(addr, [])
+        if len(queue) >= MAX_PENDING_TX:  # a radio holds a few; a flood would stall everyone
+            self._refuse(addr, req.handle, "busy")
+            return
         for other in queue:
             if start < other.end and other.start < end:
                 self._refuse(addr, req.handle, "busy")
@@ -691,7 +697,7 @@ class World:
                 losses[rec.reason] += 1
             elif rec.receiver in members:
                 r = rec.receiver
-                rx_ts = clocks[r].ticks_at(start + rec.apparent_distance_m / SPEED_OF_LIGHT)
+                rx_ts = clocks[r].ticks_at(start, rec.apparent_distance_m / SPEED_OF_LIGHT)
                 # A single-path channel: all the power arrives in the first path.
                 power = rx_power(rec.distance_m)
                 deliveries.append((r, rx_ts & TS_MASK, power, power))

@@ -86,7 +86,7 @@ def parse_clock_request(payload: bytes) -> ClockRequest:
     """Validate a request's JSON payload; :class:`ClockControlError` names what is wrong."""
     try:
         data = json.loads(payload)
-    except (UnicodeDecodeError, ValueError):
+    except (UnicodeDecodeError, ValueError, RecursionError):  # RecursionError: nested deep
         raise ClockControlError("payload is not JSON") from None
     if not isinstance(data, dict):
         raise ClockControlError("payload must be a JSON object")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from swarmd.mac.dstwr import TS_WRAP
@@ -22,7 +24,7 @@ def test_radio_clock_unwraps_readings_and_places_rx_stamps_near_them() -> None:
     assert clock.read(2) == pytest.approx(after - 3 / TICKS_PER_S)  # a reading a little behind
     # An RX stamp from just before the wrap is just before the latest reading.
     assert clock.seconds_of(TS_WRAP - 20) == pytest.approx(after - 25 / TICKS_PER_S)
-    assert RadioClock.ticks_of(after) == 5
+    assert clock.ticks_of(after) == 5
 
 
 def test_each_slot_is_handed_over_a_lead_ahead_at_its_radio_time() -> None:
@@ -59,6 +61,29 @@ def test_a_slot_the_loop_reached_too_late_is_dropped_and_counted() -> None:
     tdma.due(_ticks(1.0))
     tx, _, _ = tdma.due(_ticks(1.0302))  # slot 2 ended 10 ms ago
     assert tx is None and tdma.late_tx == 1
+
+
+@pytest.mark.parametrize("jump_s", [-2.0, -0.5, 2.0])
+def test_a_radio_clock_that_jumps_keeps_the_slots_going(jump_s: float) -> None:
+    """A counter reset: the schedule goes on (a jump back used to silence it for |jump|)."""
+    cfg = TdmaConfig(n_slots=4, slot_s=0.01, guard_s=0.0002, listen_frames=0)
+    tdma = NodeTdma(2, cfg, lead_s=0.005)
+    true_s, offset_s = 0.0, 5.0
+    sent: list[tuple[float, int]] = []  # (true time of the handover, the TX's radio time)
+    while true_s < 4.0:
+        radio_s = offset_s + true_s
+        tx, wait, _ = tdma.due(_ticks(radio_s))
+        if tx is not None:
+            sent.append((true_s, tdma.at_ts(tx)))
+            # The radio time asked for is in the radio's clock as it reads now: a lead ahead.
+            ahead = ((tdma.at_ts(tx) - _ticks(radio_s)) % TS_WRAP) / TICKS_PER_S
+            assert 0.0 <= ahead <= 0.0052
+        true_s += max(wait, 1e-6)
+        if offset_s == 5.0 and true_s >= 1.0:
+            offset_s += jump_s
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(sent)]
+    assert max(gaps) < 0.05  # at most the frame's own gaps (80 ms frames, 3 of 4 slots taken)
+    assert tdma.clock.jumps == (1 if jump_s < 0 else 0)
 
 
 def test_node_config_with_tdma_needs_the_slot_count() -> None:

@@ -22,7 +22,7 @@ from swarmd.backends.zenoh_medium import ZenohMediumBackend
 from swarmd.config import WorldConfig, load
 from swarmd.mac.dstwr import TS_MASK, TS_WRAP
 from swarmd.sim.clock import TICKS_PER_S
-from swarmd.world import World, run_world
+from swarmd.world import MAX_PENDING_TX, World, run_world
 from tests.backends import (
     clients,
     free_port,
@@ -126,6 +126,25 @@ async def test_bad_requests_are_counted_and_refusals_answered() -> None:
             assert stats["requests"] == 8
             assert (stats["too-long"], stats["busy"], stats["unknown-node"]) == (1, 1, 1)
             assert stats["transmitted"] == 1 and 7 not in sw.world.members
+        finally:
+            probe.close()
+
+
+async def test_a_node_flooding_delayed_transmissions_is_refused_beyond_the_pending_limit() -> None:
+    """Scheduled and not yet on air: at most MAX_PENDING_TX per node, then "busy"."""
+    async with virtual_swarm((1,)) as sw:
+        probe = _Probe(sw.sessions[1])
+        try:
+            world = sw.world
+            first = world.now() + 1.0
+            extra = 4
+            for i in range(MAX_PENDING_TX + extra):  # 1 ms apart: no overlap on the radio
+                at_ts = world.clock(1).ticks_at(first + 0.001 * i) & TS_MASK
+                probe.send("1", encode_tx(i + 1, b"x" * 20, at_ts))
+            await wait_for(lambda: len(probe.air) >= extra, what="the refusals")
+            refused = sorted(m.handle for m in probe.air if m.status == "busy")
+            assert refused == list(range(MAX_PENDING_TX + 1, MAX_PENDING_TX + extra + 1))
+            assert world.stats["busy"] == extra
         finally:
             probe.close()
 
@@ -265,6 +284,7 @@ async def test_clock_control_jumps_and_sets_a_clock_and_refuses_bad_requests() -
         assert world.radio_time(1) < TICKS_PER_S // 5
         for bad, reason in [
             (b"{not json", "not JSON"),
+            (b"[" * 100_000, "not JSON"),  # nested past the parser's recursion limit
             ([1, 2], "JSON object"),
             ({"node": 1, "jump": 5}, "unknown field"),
             ({"node": 0, "jump_ticks": 5}, "node must be"),

@@ -58,9 +58,15 @@ class NodeClock:
         extra = base_frac + (base_int + base_frac) * (self.drift_ppm * 1e-6)
         return self.offset_ticks + base_int, extra
 
-    def ticks_at(self, true_time_s: float) -> int:
-        """The 40-bit timestamp this clock reads at true time ``true_time_s``."""
+    def ticks_at(self, true_time_s: float, after_s: float = 0.0) -> int:
+        """The 40-bit timestamp this clock reads at true time ``true_time_s`` + ``after_s``.
+
+        ``after_s`` (a time of flight) is added in ticks, not to ``true_time_s``: 10 ns
+        added to a float of a month's seconds would keep only whole 0.5 ns steps.
+        """
         whole, extra = self._reading(true_time_s)
+        if after_s:
+            extra += after_s * TICKS_PER_S * self.rate
         return (whole + math.floor(extra + 0.5)) & TS_MASK
 
     def true_time_of(self, local_ticks: int, near_true_time: float) -> float:

@@ -375,8 +375,9 @@ class Simulation:
             if done is None:
                 self.queue_overflows += 1
                 continue
-            arrival = start + rec.apparent_distance_m / SPEED_OF_LIGHT
-            rx_ts = receiver.clock.ticks_at(arrival)
+            flight = rec.apparent_distance_m / SPEED_OF_LIGHT
+            arrival = start + flight
+            rx_ts = receiver.clock.ticks_at(start, flight)
             slotted = None
             if on_air.block is not None and receiver.tdma is not None:
                 slotted = (on_air.block, local_s(receiver.clock, arrival))

@@ -73,6 +73,24 @@ def test_matches_exact_arithmetic(offset: int, drift: float, t: float) -> None:
 
 
 @given(
+    drift=st.floats(min_value=-50.0, max_value=50.0),
+    t=st.floats(min_value=0.0, max_value=3.2e7),  # up to a year of a world's uptime
+    flight=st.floats(min_value=0.0, max_value=1e-7),  # up to 30 m
+)
+def test_a_time_of_flight_keeps_tick_precision_at_any_uptime(
+    drift: float, t: float, flight: float
+) -> None:
+    """``after_s`` is added in ticks: added to a float of a year's seconds it would be
+    rounded to whole 4 ns steps (about 1 m of flight)."""
+    clock = NodeClock(offset_ticks=12345, drift_ppm=drift)
+    rate = 1 + Fraction(drift) / 1_000_000
+    exact = Fraction(t) + Fraction(flight)
+    value = exact * TICKS_PER_S * rate + clock.offset_ticks
+    expected = int((value + Fraction(1, 2)).__floor__()) & TS_MASK
+    assert abs(((clock.ticks_at(t, flight) - expected + 1) % TS_WRAP) - 1) <= 1
+
+
+@given(
     offset=st.integers(min_value=0, max_value=TS_MASK),
     drift=st.floats(min_value=-20.0, max_value=20.0),
     near=st.floats(min_value=0.0, max_value=3600.0),

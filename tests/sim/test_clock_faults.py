@@ -23,9 +23,10 @@ class JumpingClock(NodeClock):
     jump_at: float = 0.0
     jump_ticks: int = 0
 
-    def ticks_at(self, true_time_s: float) -> int:
-        ticks = super().ticks_at(true_time_s)
-        return (ticks + self.jump_ticks) & TS_MASK if true_time_s >= self.jump_at else ticks
+    def ticks_at(self, true_time_s: float, after_s: float = 0.0) -> int:
+        ticks = super().ticks_at(true_time_s, after_s)
+        jumped = true_time_s + after_s >= self.jump_at
+        return (ticks + self.jump_ticks) & TS_MASK if jumped else ticks
 
 
 Errors = list[tuple[float, float]]
