@@ -79,6 +79,7 @@ _POSITIVE = _number(float, 0.0, low_open=True)
 _NON_NEGATIVE = _number(float, 0.0)
 _PROBABILITY = _number(float, 0.0, 1.0)
 _NODE_COUNT = _number(int, 1, 254)
+_PRIORITY = _number(int, 1, 99)  # SCHED_RR
 
 
 def _swarm_name(text: str) -> str:
@@ -759,7 +760,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def realtime_flag(p: argparse.ArgumentParser) -> None:
         p.add_argument(
-            "--realtime", type=int, default=None, metavar="PRIO",
+            "--realtime", type=_PRIORITY, default=None, metavar="PRIO",
             help="run this process's threads in the SCHED_RR real-time class at PRIO "
             "(1..99; needs root or CAP_SYS_NICE): keeps other processes from preempting "
             "it on a shared host",
@@ -1041,7 +1042,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="daemon: nodes per swarmd run process (1: a process per node, as on robots)",
     )  # fmt: skip
     p.add_argument(
-        "--realtime", type=int, default=None, metavar="PRIO",
+        "--realtime", type=_PRIORITY, default=None, metavar="PRIO",
         help="daemon: run the world and the nodes with --realtime PRIO (SCHED_RR; needs "
         "root); the routers too with --realtime-routers, the bench's subscriber never",
     )  # fmt: skip

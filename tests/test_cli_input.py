@@ -32,6 +32,10 @@ def _exit_code(argv: list[str]) -> int:
         ["watch", "--swarm", "**", "--once", "1"],
         ["record", "--swarm", "a b", "--out", "x.mcap"],
         ["emulate", "dw3000", "--corrupt", "1.5"],
+        ["run", "--address", "1", "--realtime", "200", "--check"],
+        ["router", "--realtime", "0", "--check"],
+        ["world", "--realtime", "100", "--check"],
+        ["bench", "daemon", "--realtime", "200"],
     ],
     ids=" ".join,
 )
