@@ -62,12 +62,27 @@ class TraceError(ValueError):
     """A trace file is malformed. ``line`` is 1-based (the CSV header is line 1).
 
     In an MCAP recording, ``line`` counts the frames channel's messages (``unit``).
+    ``line`` 0 is the file as a whole: the message has no position then.
     """
 
     def __init__(self, line: int, message: str, *, unit: str = "line") -> None:
-        super().__init__(f"{unit} {line}: {message}")
+        super().__init__(f"{unit} {line}: {message}" if line else message)
         self.line = line
         self.message = message
+        self.unit = unit
+
+
+#: What a text reader decodes a byte that is not text into (``errors="surrogateescape"``).
+_UNDECODED = re.compile("[\udc80-\udcff]")
+
+
+def _check_text(text: str, lineno: int, encoding: str) -> None:
+    """A line read with ``errors="surrogateescape"`` holds only ``encoding`` text."""
+    if not text.isascii() and (bad := _UNDECODED.search(text)):
+        byte = ord(bad.group()) - 0xDC00
+        raise TraceError(
+            lineno, f"not {encoding} text: byte 0x{byte:02x} at column {bad.start() + 1}"
+        )
 
 
 def _freeze(mapping: Mapping[int, Any]) -> MappingProxyType[int, Any]:
@@ -279,6 +294,7 @@ def _iter_jsonl(stream: IO[str]) -> Iterator[TraceRecord]:
     for lineno, text in enumerate(stream, start=1):
         if not text.strip():
             continue  # tolerate blank lines (e.g. an editor's final empty line)
+        _check_text(text, lineno, "UTF-8")
         try:
             rec = _parse_line(text)
             order.check(rec)
@@ -298,7 +314,7 @@ def read_jsonl(source: str | os.PathLike[str] | IO[str]) -> Iterator[TraceRecord
         path = Path(source)
 
         def from_path() -> Iterator[TraceRecord]:
-            with path.open(encoding="utf-8") as stream:
+            with path.open(encoding="utf-8", errors="surrogateescape") as stream:
                 yield from _iter_jsonl(stream)
 
         return from_path()
@@ -460,11 +476,12 @@ def read_sniffer_csv(path: str | os.PathLike[str]) -> list[TraceRecord]:
     across a 65535 -> 0 wrap. Raises :class:`TraceError` for a malformed row, time
     going backwards, a repeated message, or TX-pool copies that disagree.
     """
-    with Path(path).open(encoding="ascii", newline="") as stream:
+    with Path(path).open(encoding="ascii", errors="surrogateescape", newline="") as stream:
         lines = iter(stream)
         header = next(lines, None)
         if header is None or not header.strip():
             raise TraceError(1, "missing header")
+        _check_text(header, 1, "ASCII")
         layout = _parse_header(header)
         pending: list[_Pending] = []
         by_key: dict[tuple[int, int], _Pending] = {}
@@ -474,6 +491,7 @@ def read_sniffer_csv(path: str | os.PathLike[str]) -> list[TraceRecord]:
         for lineno, line in enumerate(lines, start=2):
             if not line.strip():
                 continue
+            _check_text(line, lineno, "ASCII")
             fields = _split(line)
             if len(fields) != layout.ncols:
                 raise TraceError(
@@ -661,11 +679,44 @@ def read_mcap(path: str | os.PathLike[str]) -> list[TraceRecord]:
 
 
 def load_trace(path: str | os.PathLike[str], fmt: str) -> list[TraceRecord]:
-    """Read a whole trace in one of :data:`FORMATS`."""
-    if fmt == "jsonl":
-        return list(read_jsonl(path))
-    if fmt == "sniffer-csv":
-        return read_sniffer_csv(path)
-    if fmt == "mcap":
-        return read_mcap(path)
+    """Read a whole trace in one of :data:`FORMATS`.
+
+    A :class:`TraceError` in a file that looks like another format says which.
+    """
+    try:
+        if fmt == "jsonl":
+            return list(read_jsonl(path))
+        if fmt == "sniffer-csv":
+            return read_sniffer_csv(path)
+        if fmt == "mcap":
+            return read_mcap(path)
+    except TraceError as exc:
+        looks = _guess_format(path)
+        if looks is None or looks == fmt:
+            raise
+        hint = f"{exc.message} ({_FORMAT_NAMES[looks]}: --format {looks}?)"
+        raise TraceError(exc.line, hint, unit=exc.unit) from exc
     raise ValueError(f"unknown trace format {fmt!r}; expected one of {', '.join(FORMATS)}")
+
+
+_FORMAT_NAMES = {"jsonl": "a JSON-lines trace", "sniffer-csv": "a sniffer CSV",
+                 "mcap": "an MCAP file"}  # fmt: skip
+
+
+def _guess_format(path: str | os.PathLike[str]) -> str | None:
+    """The format a trace file's first bytes look like, None if none of :data:`FORMATS`."""
+    try:
+        with Path(path).open("rb") as stream:
+            head = stream.read(4096)
+    except OSError:
+        return None
+    if head.startswith(_MCAP_MAGIC):
+        return "mcap"
+    first = head.split(b"\n", 1)[0].decode("ascii", "replace")
+    if first.lstrip().startswith("{"):
+        return "jsonl"
+    try:
+        _parse_header(first)
+    except TraceError:
+        return None
+    return "sniffer-csv"

@@ -77,3 +77,24 @@ def test_a_scenario_the_simulator_cannot_run_is_refused_at_once(
     assert main(["sim", str(scenario), "--out", str(tmp_path / "o.json"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert says in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize(
+    ("content", "flags", "says"),
+    [
+        (b"\x89MCAP0\r\n\x00\x01\x02", [], "line 1: not UTF-8 text: byte 0x89 at column 1 "
+         "(an MCAP file: --format mcap?)"),
+        ("# caf\u00e9\n".encode(), ["--format", "sniffer-csv"],
+         "line 1: not ASCII text: byte 0xc3 at column 6"),
+        (b"hello\n", ["--format", "mcap"], "t.trace: not an MCAP file"),
+    ],
+)  # fmt: skip
+def test_a_trace_that_is_not_text_or_not_its_format_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], content: bytes, flags: list[str],
+    says: str,
+) -> None:  # fmt: skip
+    trace = tmp_path / "t.trace"
+    trace.write_bytes(content)
+    assert main(["replay", str(trace), *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.rstrip().endswith(says) and str(trace) in err

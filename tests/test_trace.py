@@ -367,3 +367,44 @@ def test_sniffer_accepts_crlf_and_extra_columns(tmp_path: Path) -> None:
 def test_load_trace_rejects_unknown_format(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown trace format"):
         load_trace(tmp_path / "x", "csv")
+
+
+def test_a_byte_that_is_not_text_is_a_trace_error_naming_its_line(tmp_path: Path) -> None:
+    jsonl = tmp_path / "t.jsonl"
+    jsonl.write_bytes(json.dumps({**GOOD, "t": 0.5}).encode() + b'\n{"t": 1.0\xff}\n')
+    with pytest.raises(TraceError, match=r"^line 2: not UTF-8 text: byte 0xff at column 10$"):
+        load_trace(jsonl, "jsonl")
+    csv = tmp_path / "sniff.csv"
+    csv.write_bytes((HEADER3 + "\n" + BASE_ROW + "\n").encode() + "1010,\u00e9\n".encode())
+    with pytest.raises(TraceError, match=r"^line 3: not ASCII text: byte 0xc3 at column 6$"):
+        load_trace(csv, "sniffer-csv")
+
+
+@pytest.mark.parametrize(
+    ("content", "fmt", "hint"),
+    [
+        (b"\x89MCAP0\r\n\x00\x01 rest of a recording", "jsonl", "(an MCAP file: --format mcap?)"),
+        (b"\x89MCAP0\r\n\x00\x01", "sniffer-csv", "(an MCAP file: --format mcap?)"),
+        ((HEADER3 + "\n" + BASE_ROW + "\n").encode(), "jsonl",
+         "line 1: Expecting value: line 1 column 1 (char 0) "
+         "(a sniffer CSV: --format sniffer-csv?)"),
+        (json.dumps(GOOD).encode() + b"\n", "sniffer-csv", "(a JSON-lines trace: --format jsonl?)"),
+        (json.dumps(GOOD).encode() + b"\n", "mcap", "(a JSON-lines trace: --format jsonl?)"),
+    ],
+)  # fmt: skip
+def test_a_trace_in_another_format_says_which(
+    tmp_path: Path, content: bytes, fmt: str, hint: str
+) -> None:
+    path = tmp_path / "trace"
+    path.write_bytes(content)
+    with pytest.raises(TraceError) as err:
+        load_trace(path, fmt)
+    assert str(err.value).endswith(hint)
+
+
+def test_an_error_about_a_whole_file_has_no_position(tmp_path: Path) -> None:
+    path = tmp_path / "t.mcap"
+    path.write_bytes(b"not a recording at all")
+    with pytest.raises(TraceError) as err:
+        load_trace(path, "mcap")
+    assert str(err.value) == "not an MCAP file"
