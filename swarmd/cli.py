@@ -190,6 +190,18 @@ def _output_path(text: str, flag: str) -> Path:
     return path
 
 
+def _output_dir(text: str, flag: str) -> Path:
+    """A directory to write into at the end of a run, made (with its parents) before the run."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{flag}: {text!r} is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{flag}: cannot make directory {text!r}: {exc.strerror or exc}") from None
+    return path
+
+
 def cmd_sim(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.mac.ranging import ProtocolName
     from swarmd.progress import progress_bar
@@ -234,7 +246,7 @@ def cmd_experiment(args: argparse.Namespace, out: TextIO) -> int:
     if args.name not in EXPERIMENTS:
         raise InputError(f"unknown experiment {args.name!r}; one of: {', '.join(EXPERIMENTS)}")
     path = run_experiment(
-        args.name, Path(args.out), runs=args.runs, seed=args.seed, quick=args.quick,
+        args.name, _output_dir(args.out, "--out"), runs=args.runs, seed=args.seed, quick=args.quick,
         progress=not args.quiet,
     )  # fmt: skip
     out.write(f"{args.name}: {path}\n")
@@ -435,10 +447,11 @@ def cmd_dashboard(args: argparse.Namespace, out: TextIO) -> int:
 def cmd_plot(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.plot import RecordingError, plot_recording
 
+    out_dir = _output_dir(args.out, "--out")
     try:
-        paths = plot_recording(Path(args.recording), Path(args.out))
+        paths = plot_recording(Path(args.recording), out_dir)
     except OSError as exc:
-        raise InputError(f"{args.recording}: {exc.strerror or exc}") from exc
+        raise InputError(f"{exc.filename or args.recording}: {exc.strerror or exc}") from exc
     except RecordingError as exc:
         raise InputError(f"{args.recording}: {exc}") from exc
     for path in paths:

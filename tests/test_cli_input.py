@@ -98,3 +98,22 @@ def test_a_trace_that_is_not_text_or_not_its_format_is_one_line(
     assert main(["replay", str(trace), *flags]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.rstrip().endswith(says) and str(trace) in err
+
+
+@pytest.mark.parametrize("command", ["experiment", "plot"])
+def test_an_output_directory_that_cannot_be_made_is_refused_before_the_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str
+) -> None:
+    taken = tmp_path / "rates.png"
+    taken.write_text("a file, not a directory")
+    first = ["experiment", "table1-reception", "--quick", "--quiet"]
+    if command == "plot":
+        first = ["plot", str(tmp_path / "run.mcap")]
+    assert main([*first, "--out", str(taken)]) == 2
+    assert main([*first, "--out", "/proc/swarmd-nope"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == [
+        f"swarmd {command}: error: --out: {str(taken)!r} is not a directory",
+        f"swarmd {command}: error: --out: cannot make directory '/proc/swarmd-nope': "
+        "No such file or directory",
+    ]
