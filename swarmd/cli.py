@@ -462,12 +462,18 @@ def cmd_plot(args: argparse.Namespace, out: TextIO) -> int:
 def cmd_compose(args: argparse.Namespace, out: TextIO) -> int:
     from swarmd.compose import compose_file
 
+    path = None if args.out is None else _output_path(args.out, "--out")
     try:
         text = compose_file(args.nodes, swarm=args.swarm, image=args.image, router_port=args.port)
-    except ValueError as exc:
-        raise InputError(str(exc)) from exc
-    if args.out:
-        Path(args.out).write_text(text)
+    except ValueError as exc:  # named after compose_file's parameters: say the flags
+        field, _, reason = str(exc).partition(": ")
+        flag = {"router_port": "port"}.get(field, field)
+        raise InputError(f"--{flag}: {reason}") from exc
+    if path is not None:
+        try:
+            path.write_text(text)
+        except OSError as exc:
+            raise InputError(f"--out: {args.out}: {exc.strerror or exc}") from None
         out.write(f"wrote {args.out}: router, world and node1..node{args.nodes}\n")
     else:
         out.write(text)

@@ -367,3 +367,23 @@ def test_compose_swarm_runs(tmp_path: Path) -> None:
     if missing:
         pytest.skip(missing)
     _run_swarm(tmp_path, ["-m", "swarmd"], nodes=3, swarm="demo", expect_world_token=True)
+
+
+@pytest.mark.parametrize(
+    ("flags", "says"),
+    [
+        (["--port", "0"], "--port: must be 1..65535, got 0"),
+        (["--image", "bad image"], "--image: must be a non-empty image reference"),
+        (["--out", "/nonexistent-swarmd/dc.yml"], "--out: no directory '/nonexistent-swarmd'"),
+        (["--out", "/proc/swarmd-dc.yml"], "--out: /proc/swarmd-dc.yml: "),
+    ],
+)
+def test_swarmd_compose_bad_flags_are_one_line_naming_the_flag(
+    capsys: pytest.CaptureFixture[str], flags: list[str], says: str
+) -> None:
+    from swarmd.cli import main
+
+    assert main(["compose", "--nodes", "3", *flags]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.count("\n") == 1
+    assert captured.err.startswith(f"swarmd compose: error: {says}")
