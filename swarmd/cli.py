@@ -638,10 +638,8 @@ def cmd_bench(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_emulate_dw3000(args: argparse.Namespace, out: TextIO) -> int:
-    import asyncio
-
     from swarmd.backends.serial_proto import VERSION
-    from swarmd.emulators.dw3000 import Faults, run_emulator
+    from swarmd.emulators.dw3000 import Faults, LinkError, check_link, run_emulator
 
     for flag in ("corrupt", "garbage", "truncate"):
         if not 0.0 <= getattr(args, flag) <= 1.0:
@@ -652,19 +650,23 @@ def cmd_emulate_dw3000(args: argparse.Namespace, out: TextIO) -> int:
     if not 0 <= version <= 255:
         raise InputError("--protocol-version must be 0..255")
     faults = Faults(corrupt=args.corrupt, garbage=args.garbage, truncate=args.truncate)
-    return asyncio.run(
-        run_emulator(
-            connect=args.connect or ["tcp/127.0.0.1:7447"], swarm=args.swarm,
-            link=Path(args.link) if args.link else None, address=args.address,
-            standalone=args.standalone, version=version, faults=faults, seed=args.seed, out=out,
-        )
-    )  # fmt: skip
+    link = Path(args.link) if args.link else None
+    try:
+        if link is not None:
+            check_link(link)  # now, not after the wait for a router
+        return _serve(
+            run_emulator(
+                connect=args.connect or ["tcp/127.0.0.1:7447"], swarm=args.swarm, link=link,
+                address=args.address, standalone=args.standalone, version=version,
+                faults=faults, seed=args.seed, out=out,
+            )
+        )  # fmt: skip
+    except LinkError as exc:
+        raise (HostRefused if exc.held else InputError)(str(exc)) from None
 
 
 def cmd_emulate_crazyflie(args: argparse.Namespace, out: TextIO) -> int:
-    import asyncio
-
-    from swarmd.emulators.crazyflie import run_fake_crazyflie
+    from swarmd.emulators.crazyflie import PortError, check_port, run_fake_crazyflie
 
     if not 1 <= args.address <= 254:
         raise InputError("--address must be 1..254")
@@ -674,14 +676,18 @@ def cmd_emulate_crazyflie(args: argparse.Namespace, out: TextIO) -> int:
         raise InputError("--drop must be a probability, 0..1")
     if args.silence <= 0:
         raise InputError("--silence must be > 0")
-    return asyncio.run(
-        run_fake_crazyflie(
-            connect=args.connect or ["tcp/127.0.0.1:7447"], swarm=args.swarm,
-            address=args.address, port=args.port, onboard=args.onboard,
-            standalone=args.standalone, drop=args.drop, silence_s=args.silence, seed=args.seed,
-            out=out,
-        )
-    )  # fmt: skip
+    try:
+        check_port("127.0.0.1", args.port)  # now, not after the wait for a router
+        return _serve(
+            run_fake_crazyflie(
+                connect=args.connect or ["tcp/127.0.0.1:7447"], swarm=args.swarm,
+                address=args.address, port=args.port, onboard=args.onboard,
+                standalone=args.standalone, drop=args.drop, silence_s=args.silence,
+                seed=args.seed, out=out,
+            )
+        )  # fmt: skip
+    except PortError as exc:
+        raise HostRefused(f"--port: {exc}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:

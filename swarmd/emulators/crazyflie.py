@@ -65,7 +65,7 @@ from swarmd.mac.dstwr import TS_MASK
 from swarmd.mac.message import SenderState
 from swarmd.sim.clock import TICKS_PER_S
 
-__all__ = ["FakeCrazyflie", "Faults", "run_fake_crazyflie"]
+__all__ = ["FakeCrazyflie", "Faults", "PortError", "check_port", "run_fake_crazyflie"]
 
 log = logging.getLogger("swarmd.emulate.crazyflie")
 
@@ -94,6 +94,21 @@ _TX_STATUS: Final = {
     "busy": crtp.TxStatus.BUSY,
     "too-long": crtp.TxStatus.TOO_LONG,
 }
+
+
+class PortError(Exception):
+    """The UDP port to serve on cannot be bound (another process holds it)."""
+
+
+def check_port(host: str, port: int) -> None:
+    """Raise :class:`PortError` if ``host:port`` cannot be bound now (before a long start)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            raise PortError(f"udp {host}:{port}: {exc.strerror or exc}") from None
 
 
 def crtp_header(port: int, channel: int) -> int:
@@ -234,9 +249,12 @@ class FakeCrazyflie:
     async def start(self) -> str:
         """Bind the UDP port, start the radio; returns the URI to connect to."""
         loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Protocol(self), local_addr=(self.host, self.port)
-        )
+        try:
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Protocol(self), local_addr=(self.host, self.port)
+            )
+        except OSError as exc:
+            raise PortError(f"udp {self.host}:{self.port}: {exc.strerror or exc}") from None
         self._transport = transport
         self.port = transport.get_extra_info("sockname")[1]
         await self.radio.start()

@@ -211,7 +211,15 @@ class Dw3000Emulator:
     async def start(self) -> str:
         """Open the pty; returns the slave's path (the ``port`` the host opens)."""
         self._loop = asyncio.get_running_loop()
-        self._open_pty()
+        if self.link is not None:
+            check_link(self.link)
+        try:
+            self._open_pty()
+        except OSError as exc:  # the symlink cannot be made there
+            self._close_pty()
+            if self.link is None:
+                raise
+            raise LinkError(f"--link: {exc.filename or self.link}: {exc.strerror or exc}") from None
         self._heartbeat_task = asyncio.create_task(self._heartbeats())
         return self.slave_path
 
@@ -511,6 +519,33 @@ class Dw3000Emulator:
         self._active = False
         self._configured = False
         self._overrun_unreported = False
+
+
+class LinkError(Exception):
+    """``--link`` cannot be made: ``held`` when another running emulator's pty is behind it."""
+
+    def __init__(self, message: str, *, held: bool = False) -> None:
+        super().__init__(message)
+        self.held = held
+
+
+def check_link(link: Path) -> None:
+    """Raise :class:`LinkError` unless ``link`` is free for this emulator's symlink.
+
+    Free: nothing there, or a stale symlink (its pty is gone: that emulator has died).
+    A symlink to a live pty is another emulator's port, which a node may have open.
+    """
+    if not link.parent.is_dir():
+        raise LinkError(f"--link: no directory {str(link.parent)!r}")
+    if link.is_symlink():
+        target = link.resolve()
+        if target.exists():
+            if target.is_char_device():
+                raise LinkError(f"--link: {link} is held by another emulator (-> {target})",
+                                held=True)  # fmt: skip
+            raise LinkError(f"--link: {link} is a symlink to {target}, not an emulator's")
+    elif link.exists():
+        raise LinkError(f"--link: {link} exists and is not a symlink")
 
 
 # --- the command ------------------------------------------------------------------------------
