@@ -867,7 +867,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refresh", type=_POSITIVE, default=0.5, help="refresh period, s (default 0.5)")
     p.add_argument(
         "--once", type=_NON_NEGATIVE, default=None, metavar="SECONDS",
-        help="print one frame after SECONDS and exit (for scripts)",
+        help="print one frame SECONDS after the start and exit (for scripts); exit 1 if no "
+        "router answered by then",
     )  # fmt: skip
     p.set_defaults(func=cmd_watch)
 

@@ -276,8 +276,9 @@ async def watch(
     out: TextIO,
     refresh_s: float = 0.5,
     once_after_s: float | None = None,
+    stop: asyncio.Event | None = None,
 ) -> int:
-    """Show the swarm on ``out`` until cancelled, or one frame after ``once_after_s`` s.
+    """Show the swarm on ``out`` until cancelled or ``stop``, or one frame after ``once_after_s`` s.
 
     On a TTY each frame replaces the last (clear + home); otherwise frames follow
     each other, separated by a blank line, so the output can be logged or piped.
@@ -294,14 +295,22 @@ async def watch(
 
     tty = bool(getattr(out, "isatty", lambda: False)())
     subs = await asyncio.to_thread(_subscribe, session, swarm, from_zenoh)
+    stop = stop or asyncio.Event()
+
+    async def stopped_within(seconds: float) -> bool:
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), seconds)
+        return stop.is_set()
+
     try:
         if once_after_s is not None:
-            await asyncio.sleep(once_after_s)
-            _write_frame(out, state, tty)
+            if not await stopped_within(once_after_s):
+                _write_frame(out, state, tty)
             return 0
         while True:
             _write_frame(out, state, tty)
-            await asyncio.sleep(refresh_s)
+            if await stopped_within(refresh_s):
+                return 0
     finally:
         for sub in subs:
             with contextlib.suppress(Exception):
@@ -317,13 +326,39 @@ async def run_watch(
     once_after_s: float | None = None,
     extra: dict[str, Any] | None = None,
 ) -> int:
-    """Open a client session to ``connect`` (waiting for a router), :func:`watch`, close."""
-    from swarmd.config import ZenohSection
-    from swarmd.daemon import close_session, open_session
+    """Open a client session to ``connect`` (waiting for a router), :func:`watch`, close.
 
+    SIGINT and SIGTERM end it (exit 0). ``once_after_s`` bounds the whole run: the frame
+    comes that long after the start, and :class:`~swarmd.daemon.SessionError` if no
+    router answered by then.
+    """
+    from swarmd.config import ZenohSection
+    from swarmd.daemon import SessionError, close_session, install_stop_handlers, open_session
+
+    stop, gave_up = asyncio.Event(), asyncio.Event()
+    install_stop_handlers(stop)
+    loop = asyncio.get_running_loop()
+    started = loop.time()
+
+    def give_up() -> None:
+        gave_up.set()
+        stop.set()
+
+    timer = None if once_after_s is None else loop.call_later(once_after_s, give_up)
     section = ZenohSection(mode="client", connect=connect, extra=extra or {})
-    session = await open_session(section, announce="swarmd watch")
     try:
-        return await watch(session, swarm, out=out, refresh_s=refresh_s, once_after_s=once_after_s)
+        session = await open_session(section, stop, announce="swarmd watch")
+    finally:
+        if timer is not None:
+            timer.cancel()
+    if session is None:
+        if gave_up.is_set():
+            raise SessionError(f"no zenoh router at {', '.join(connect)} within {once_after_s:g} s")
+        return 0
+    if once_after_s is not None:
+        once_after_s = max(0.0, once_after_s - (loop.time() - started))
+    try:
+        return await watch(session, swarm, out=out, refresh_s=refresh_s,
+                           once_after_s=once_after_s, stop=stop)  # fmt: skip
     finally:
         await close_session(session)

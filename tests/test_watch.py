@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import io
+import signal
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from typing import Any, Literal
 
@@ -235,3 +239,42 @@ async def test_run_watch_opens_and_closes_its_session(router: str) -> None:
         publisher.close()
     assert rc == 0
     assert _row(out.getvalue(), "7 ")[:2] == ["7", "yes"]
+
+
+def _watch_process(*flags: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "swarmd", "watch", "--swarm", SWARM, *flags],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+def test_watch_once_without_a_router_gives_up_in_time() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    started = time.monotonic()
+    viewer = _watch_process("--connect", endpoint, "--once", "1")
+    try:
+        _, err = viewer.communicate(timeout=30)
+    finally:
+        viewer.kill()
+    assert time.monotonic() - started < 15
+    assert viewer.returncode == 1
+    assert err == f"swarmd watch: error: no zenoh router at {endpoint} within 1 s\n"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("where", ["watching", "waiting for a router"])
+def test_watch_exits_0_at_sigint_and_sigterm(router: str, sig: signal.Signals, where: str) -> None:
+    endpoint = router if where == "watching" else f"tcp/127.0.0.1:{free_port()}"
+    viewer = _watch_process("--connect", endpoint, "--refresh", "0.1")
+    try:
+        assert viewer.stdout is not None and viewer.stderr is not None
+        if where == "watching":
+            assert viewer.stdout.readline().startswith("swarmd watch:")  # a frame: it is up
+        else:
+            assert "waiting for a zenoh router" in viewer.stderr.readline()
+        viewer.send_signal(sig)
+        _, err = viewer.communicate(timeout=10)
+    finally:
+        viewer.kill()
+    assert viewer.returncode == 0, err
+    assert "Traceback" not in err
