@@ -359,8 +359,9 @@ def cmd_world(args: argparse.Namespace, out: TextIO) -> int:
     if args.nodes is not None:
         overrides["nodes"] = args.nodes
     config = _load_config(WorldConfig, args, overrides)
+    base_dir = Path(args.config).parent if args.config else None  # of a relative mobility.file
     try:  # a pure constructor: it reads the trajectory file and checks the drones
-        world = World(config)
+        world = World(config, base_dir=base_dir)
     except (ValueError, OSError) as exc:
         raise InputError(f"world configuration: {exc}") from None
     if args.check:

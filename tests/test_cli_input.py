@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -67,6 +68,10 @@ def test_an_output_file_in_a_missing_directory_is_refused_before_the_run(
         ('[mobility]\nmodel = "trajectory"\n', "mobility.file is required"),
         ('[mobility]\nmodel = "trajectory"\nfile = "gone.csv"\n', "gone.csv"),
         ('nodes = 3\nmac = "tdma"\n[tdma]\nn_slots = 2\n', "n_slots (2) must be at least nodes"),
+        (
+            'nodes = 5\n[mobility]\nmodel = "approach-retreat"\n',
+            "nodes: mobility model 'approach-retreat' moves exactly 2 nodes, got 5",
+        ),
     ],
 )
 def test_a_scenario_the_simulator_cannot_run_is_refused_at_once(
@@ -117,3 +122,39 @@ def test_an_output_directory_that_cannot_be_made_is_refused_before_the_run(
         f"swarmd {command}: error: --out: cannot make directory '/proc/swarmd-nope': "
         "No such file or directory",
     ]
+
+
+def test_a_trajectory_file_is_relative_to_its_scenario(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    scenarios = tmp_path / "scenarios"
+    scenarios.mkdir()
+    (scenarios / "paths.csv").write_text("t,node,x,y,z\n0,1,0,0,1\n0,2,2,0,1\n")
+    (scenarios / "s.toml").write_text(
+        'duration_s = 0.5\n[mobility]\nmodel = "trajectory"\nfile = "paths.csv"\n'
+    )
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert main(["sim", "../scenarios/s.toml", "--out", "o.json", "--quiet"]) == 0
+    assert json.loads((elsewhere / "o.json").read_text())["nodes"] == 2
+    # The replay's --scenario reads the same file (its [ranging]) from anywhere too.
+    trace = elsewhere / "t.jsonl"
+    trace.write_text("")
+    assert main(["replay", str(trace), "--scenario", "../scenarios/s.toml"]) == 0
+    # And a world's configuration file.
+    (scenarios / "world.toml").write_text(
+        'nodes = 2\n[mobility]\nmodel = "trajectory"\nfile = "paths.csv"\n'
+    )
+    assert main(["world", "--config", "../scenarios/world.toml", "--check"]) == 0
+    assert capsys.readouterr().err == ""
+
+
+def test_a_world_with_approach_retreat_for_more_than_2_nodes_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "world.toml"
+    config.write_text('nodes = 5\n[mobility]\nmodel = "approach-retreat"\n')
+    assert main(["world", "--config", str(config), "--check"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "nodes: mobility model 'approach-retreat'" in err

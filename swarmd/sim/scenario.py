@@ -247,6 +247,10 @@ class MobilitySection(_Strict):
                 pause_s=(0.0, self.pause_max_s),
             )
         if m == "approach-retreat":
+            if nodes != 2:  # nodes 1 and 2, whatever the swarm's size says
+                raise ValueError(
+                    f"nodes: mobility model 'approach-retreat' moves exactly 2 nodes, got {nodes}"
+                )
             return mob.ApproachRetreat(
                 near_m=self.near_m, far_m=self.far_m, speed_m_s=self.speed_m_s,
                 height_m=self.height_m,
@@ -340,5 +344,10 @@ def read_toml(path: Path, error: type[ValueError]) -> dict[str, Any]:
 
 
 def load_scenario(path: Path) -> Scenario:
-    """Read and validate a scenario TOML file."""
-    return parse_scenario(read_toml(path, ScenarioError), str(path))
+    """Read and validate a scenario TOML file; a relative ``mobility.file`` is relative to it."""
+    scenario = parse_scenario(read_toml(path, ScenarioError), str(path))
+    file = scenario.mobility.file
+    if file is not None and not Path(file).is_absolute():
+        mobility = scenario.mobility.model_copy(update={"file": str(path.parent / file)})
+        scenario = scenario.model_copy(update={"mobility": mobility})
+    return scenario
