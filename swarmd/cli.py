@@ -691,12 +691,44 @@ def cmd_emulate_crazyflie(args: argparse.Namespace, out: TextIO) -> int:
         raise HostRefused(f"--port: {exc}") from None
 
 
+def package_version() -> str:
+    """The installed package's version; in a source tree that is not installed, pyproject's."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("swarmd")
+    except PackageNotFoundError:
+        pass
+    import tomllib
+
+    from swarmd import __version__
+
+    pyproject = Path(__file__).resolve().parent.parent / "pyproject.toml"
+    try:
+        project = tomllib.loads(pyproject.read_text(encoding="utf-8")).get("project", {})
+    except (OSError, ValueError):
+        return __version__
+    return str(project["version"]) if project.get("name") == "swarmd" else __version__
+
+
+class _Version(argparse.Action):
+    """``--version``, looked up only when asked (importlib.metadata is not free)."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, *_: Any) -> None:
+        print(f"swarmd {package_version()}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="swarmd",
         description="UWB swarm ranging: Swarm Ranging 2.0 (with SRv1 and DS-TWR baselines), "
         "trace replay, simulation and a real-time daemon.",
     )
+    parser.add_argument("--version", action=_Version, help="print the version and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser(
