@@ -181,7 +181,7 @@ def test_read_mcap_rejects_bad_recordings_with_a_reason(tmp_path: Path) -> None:
         read_mcap(_recording(tmp_path, [_row(0.1, 1, 5), _row(0.2, 1, 1)]))
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap file at all")
-    with pytest.raises(TraceError, match="file 0: not an MCAP file"):
+    with pytest.raises(TraceError, match=r"^not an MCAP file$"):
         read_mcap(junk)
     # What a recorder killed by SIGKILL leaves: the start of a file, no summary.
     whole = _recording(tmp_path, [_row(0.1 * i, 1, i) for i in range(1, 200)]).read_bytes()
