@@ -590,7 +590,10 @@ class Node:
         state = None if self.estimation is None else self.estimation.state_block(now)
         seq, frame = self._frame(now, state, self.tdma.block(tx))
         at_ts = self.tdma.at_ts(tx)
-        if self._tdma_soft and takes_soft_delayed_tx(self.backend):
+        # Soft only while its instant is still ahead: a soft frame already late would go
+        # on air "as soon as possible", in a later slot, another node's.
+        ahead = signed_delta(at_ts, radio) > 0
+        if self._tdma_soft and ahead and takes_soft_delayed_tx(self.backend):
             handle = self.backend.transmit(frame, at_ts, soft=True)  # type: ignore[call-arg]
         else:  # hard: too late for its slot, it is refused ("late" in tx_failed)
             handle = self.backend.transmit(frame, at_ts)

@@ -323,3 +323,53 @@ def test_frames_from_our_own_address_warn_that_another_node_has_it(
     assert len(warnings) == 2  # at 0 and at 61 s
     assert "another radio sends as address 1 in swarm t" in warnings[0]
     assert node.core.counters.dropped == {"own-address": 4}
+
+
+class _SlotRadio:
+    """A soft-delayed-TX radio whose clock reads what the test sets; it records handovers."""
+
+    name = "fake"
+    soft_delayed_tx = True
+
+    def __init__(self) -> None:
+        self.events: asyncio.Queue[BackendEvent] = asyncio.Queue()
+        self.health = BackendHealth(state=BackendState.UP)
+        self.reading_s = 1.0
+        self.handovers: list[tuple[int | None, bool]] = []
+
+    async def start(self) -> None:
+        pass
+
+    async def close(self) -> None:
+        pass
+
+    def radio_time(self) -> int:
+        return _ticks(self.reading_s)
+
+    def transmit(self, frame: bytes, at_ts: int | None = None, *, soft: bool = False) -> int:
+        self.handovers.append((at_ts, soft))
+        return len(self.handovers)
+
+
+def test_a_tdma_slot_frame_already_late_is_not_sent_soft() -> None:
+    """Soft means "on air as soon as possible if late": in a later slot, another node's.
+
+    So a slot frame whose instant has passed goes hard (refused "late" if it is), and only
+    one still ahead goes soft.
+    """
+    config = NodeConfig.model_validate({
+        "swarm": "t", "node": {"address": 2}, "mac": "tdma",
+        "tdma": {"n_slots": 4, "slot_ms": 10.0, "guard_us": 200.0, "listen_frames": 0},
+    })  # fmt: skip
+    radio = _SlotRadio()
+    node = Node(config, session=_Session(), backend=radio)
+    assert node.tdma is not None
+    lead = node.tdma.lead_s
+    node._tdma_step(0.0)  # the core starts at radio time 1.0: own slot 2 at 1.0102
+    radio.reading_s = 1.0102 - lead  # a lead ahead: on time
+    node._tdma_step(0.0)
+    radio.reading_s = 1.0152 + 0.002  # its join beacon's instant passed 2 ms ago
+    node._tdma_step(0.0)
+    (on_time, soft_on_time), (late, soft_late) = radio.handovers
+    assert on_time == _ticks(1.0102) and soft_on_time
+    assert late == _ticks(1.0152) and not soft_late
