@@ -183,7 +183,8 @@ class EstimationSection(_Strict):
     hold_time_s: float = Field(3.0, gt=0)
     #: Neighbours tracked at most.
     max_tracks: int = Field(32, ge=1, le=254)
-    #: Own odometry older than this is not shared in the state block, s.
+    #: Own odometry older than this is not shared in the state block, and our own
+    #: velocity is then zero in our filters, s.
     odometry_max_age_s: float = Field(0.5, gt=0)
     #: A neighbour's shared velocity is held this long at most, then taken as zero (a
     #: message of it without a state block does the same at once), s.
@@ -204,7 +205,8 @@ class EstimationSection(_Strict):
         )  # fmt: skip
         return LocalizerConfig(
             ekf=ekf, hold_time_s=self.hold_time_s, max_tracks=self.max_tracks,
-            peer_state_max_age_s=self.peer_state_max_age_s, max_speed_m_s=self.max_speed_m_s,
+            peer_state_max_age_s=self.peer_state_max_age_s,
+            own_odometry_max_age_s=self.odometry_max_age_s, max_speed_m_s=self.max_speed_m_s,
             max_yaw_rate_rad_s=self.max_yaw_rate_rad_s, max_height_m=self.max_height_m,
         )  # fmt: skip
 

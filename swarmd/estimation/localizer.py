@@ -32,7 +32,8 @@ A neighbour's velocity and yaw rate are held only while they are fresh: a messag
 without a state block from a tracked neighbour (its node stops sharing when its
 odometry goes stale), an implausible state, or a held state older than
 ``peer_state_max_age_s`` make them zero from then on (its height is kept), so a
-neighbour that stopped reporting is not integrated flying off for ever.
+neighbour that stopped reporting is not integrated flying off for ever. Ours the
+same: our odometry older than ``own_odometry_max_age_s`` holds us still.
 
 Odometry, ours and the neighbours', is validated here (:func:`plausible_state`:
 finite, speed at most ``max_speed_m_s``, yaw rate at most ``max_yaw_rate_rad_s``,
@@ -87,6 +88,10 @@ class LocalizerConfig:
     #: zero, height kept): several message periods, so that a lost message or two is
     #: bridged, but not a neighbour that stopped sharing.
     peer_state_max_age_s: float = 1.0
+    #: Our own odometry's velocity and yaw rate are held this long at most, s (then zero,
+    #: height kept): a flight controller whose odometry stopped is not flying on for ever.
+    #: The node's ``odometry_max_age_s``, after which it stops sharing its state too.
+    own_odometry_max_age_s: float = 0.5
     #: Odometry beyond these is refused as implausible (:func:`plausible_state`): the
     #: horizontal speed, m/s; the yaw rate, rad/s (20 rad/s is about 1150 deg/s, most
     #: of a flight gyro's range); the height's magnitude, m.
@@ -96,8 +101,8 @@ class LocalizerConfig:
 
     def __post_init__(self) -> None:
         for name in (
-            "hold_time_s", "peer_state_max_age_s", "max_speed_m_s", "max_yaw_rate_rad_s",
-            "max_height_m",
+            "hold_time_s", "peer_state_max_age_s", "own_odometry_max_age_s", "max_speed_m_s",
+            "max_yaw_rate_rad_s", "max_height_m",
         ):  # fmt: skip
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
@@ -136,6 +141,12 @@ class _Track:
         #: Our odometry and the neighbour's, as the filter's input vector.
         self.inputs = STILL
 
+    def stop_own(self) -> None:
+        """Hold us still from now in this filter (our odometry stopped): zero own inputs."""
+        inputs = self.inputs
+        if inputs.own_vx or inputs.own_vy or inputs.own_yaw_rate:
+            self.inputs = inputs._replace(own_vx=0.0, own_vy=0.0, own_yaw_rate=0.0)
+
     def stop_peer(self) -> None:
         """Hold the neighbour still from now (no fresh state): zero velocity, same height."""
         state = self.state
@@ -169,6 +180,8 @@ class RelativeLocalizer:
         #: Filters started over at P0, by :class:`~swarmd.estimation.events.ResetReason`.
         self.resets: dict[str, int] = {}
         self._own: SenderState | None = None
+        #: When our latest odometry came.
+        self._own_at: float | None = None
         #: Sums of our odometry (vx, vy, yaw rate, samples) since the last shared state.
         self._since_shared = [0.0, 0.0, 0.0, 0]
 
@@ -218,14 +231,10 @@ class RelativeLocalizer:
             return None
         if now is None or now <= track.ekf.t:
             return track.ekf.pose()
-        ahead = copy.copy(track.ekf)
-        inputs = track.inputs
-        expires = track.state_at + self.config.peer_state_max_age_s
-        if now > expires and inputs[3:] != STILL[3:]:
-            ahead.predict(inputs, expires)
-            inputs = inputs._replace(peer_vx=0.0, peer_vy=0.0, peer_yaw_rate=0.0)
-        ahead.predict(inputs, now)
-        return ahead.pose()
+        ahead = copy.copy(track)
+        ahead.ekf = copy.copy(track.ekf)
+        self._advance(ahead, now)
+        return ahead.ekf.pose()
 
     def poses(self, now: float | None = None) -> Iterator[RelativePose]:
         """Every tracked neighbour's estimate (see :meth:`pose`), by ascending address."""
@@ -243,7 +252,6 @@ class RelativeLocalizer:
         """
         if not plausible_state(own, self.config):
             return [StateRejected(now, None)]
-        self._own = own
         acc = self._since_shared
         acc[0] += own.vx
         acc[1] += own.vy
@@ -251,7 +259,10 @@ class RelativeLocalizer:
         acc[3] += 1
         out: list[EstimationEvent] = []
         for track in self._tracks.values():
-            self._predict(track, now, out)
+            self._predict(track, now, out)  # with the previous sample (stale: still)
+        self._own = own
+        self._own_at = now
+        for track in self._tracks.values():
             peer = track.state
             track.inputs = RelativeInputs(
                 own.vx, own.vy, own.yaw_rate, peer.vx, peer.vy, peer.yaw_rate
@@ -307,6 +318,9 @@ class RelativeLocalizer:
         track.state_at = now
         own = self._own
         if own is not None:
+            assert self._own_at is not None
+            if now - self._own_at > self.config.own_odometry_max_age_s:
+                own = own._replace(vx=0.0, vy=0.0, yaw_rate=0.0)  # stale: held still
             track.inputs = RelativeInputs(
                 own.vx, own.vy, own.yaw_rate, state.vx, state.vy, state.yaw_rate
             )
@@ -370,18 +384,39 @@ class RelativeLocalizer:
     # -- prediction --------------------------------------------------------------------------
 
     def _predict(self, track: _Track, now: float, out: list[EstimationEvent]) -> None:
-        """The track's filter up to ``now``, the neighbour held still once its state is stale."""
-        ekf = track.ekf
-        if now > ekf.t:
-            expires = track.state_at + self.config.peer_state_max_age_s
-            if now > expires and track.inputs[3:] != STILL[3:]:
-                if not ekf.predict(track.inputs, expires):
-                    self._count_reset(track, expires, ResetReason.GAP, out)
-                track.stop_peer()
-            if not ekf.predict(track.inputs, now):
-                self._count_reset(track, now, ResetReason.GAP, out)
-        if not ekf.is_finite():
+        """The track's filter up to ``now`` (see :meth:`_advance`), resets counted."""
+        for at in self._advance(track, now):
+            self._count_reset(track, at, ResetReason.GAP, out)
+        if not track.ekf.is_finite():
             self._reset(track, now, ResetReason.NON_FINITE, out)
+
+    def _advance(self, track: _Track, now: float) -> list[float]:
+        """Predict the track's filter up to ``now``, holding still whoever's input went stale.
+
+        The neighbour's velocity and yaw rate become zero ``peer_state_max_age_s`` after
+        its last shared state, ours ``own_odometry_max_age_s`` after our last odometry,
+        each at its own instant. Returns the instants at which a gap beyond
+        ``max_gap_s`` re-initialised the filter.
+        """
+        ekf = track.ekf
+        gaps: list[float] = []
+        if not now > ekf.t:
+            return gaps
+        cfg = self.config
+        stops = []
+        if track.inputs[3:] != STILL[3:]:
+            stops.append((track.state_at + cfg.peer_state_max_age_s, track.stop_peer))
+        if track.inputs[:3] != STILL[:3] and self._own_at is not None:
+            stops.append((self._own_at + cfg.own_odometry_max_age_s, track.stop_own))
+        for at, stop in sorted(stops, key=lambda s: s[0]):
+            if now <= at:
+                break
+            if not ekf.predict(track.inputs, at):
+                gaps.append(at)
+            stop()
+        if not ekf.predict(track.inputs, now):
+            gaps.append(now)
+        return gaps
 
     def _reset(
         self, track: _Track, now: float, reason: ResetReason, out: list[EstimationEvent]

@@ -99,9 +99,9 @@ def test_reading_a_pose_ahead_never_changes_the_filter() -> None:
     loc.odometry(SenderState(0.5, 0.0, 0.0, 1.0), 0.0)
     loc.receive(msg(3, 1), 0.0)
     now = loc.pose(3)
-    ahead = loc.pose(3, 1.0)
+    ahead = loc.pose(3, 0.4)  # within the odometry's max age (0.5 s): it is held
     assert now is not None and ahead is not None
-    assert ahead.x == pytest.approx(1.5) and ahead.t == 1.0
+    assert ahead.x == pytest.approx(1.8) and ahead.t == 0.4
     assert ahead.cov.xx > now.cov.xx
     assert loc.pose(3) == now
     assert list(loc.poses()) == [now]
@@ -222,6 +222,22 @@ def test_a_stale_peer_state_is_held_for_peer_state_max_age_only() -> None:
     # A fresh state moves it again.
     loc.peer_odometry(2, SenderState(0.0, -1.0, 0.0, 1.5), 2.0)
     assert loc.pose(2, 2.25).y == pytest.approx(0.25)  # type: ignore[union-attr]
+
+
+def test_our_own_stale_odometry_is_held_for_its_max_age_only() -> None:
+    """Our odometry stops (the flight controller's link), the neighbour's states go on."""
+    config = LocalizerConfig(own_odometry_max_age_s=0.5)
+    loc = RelativeLocalizer(config, priors={2: (2.0, 0.0, 0.0)})
+    loc.odometry(SenderState(1.0, 0.0, 0.0, 1.5), 0.0)  # flying at it at 1 m/s
+    loc.peer_odometry(2, SenderState(0.0, 0.0, 0.0, 1.5), 0.0)
+    assert loc.pose(2, 2.0).x == pytest.approx(1.5)  # type: ignore[union-attr]
+    for k in range(1, 31):  # 3 s of the neighbour's states, none of our odometry
+        loc.peer_odometry(2, SenderState(0.0, 0.0, 0.0, 1.5), 0.1 * k)
+    pose = loc.pose(2)
+    assert pose is not None and pose.x == pytest.approx(1.5) and pose.t == pytest.approx(3.0)
+    # Fresh odometry moves us again; the gap since the last sample was held still.
+    loc.odometry(SenderState(-1.0, 0.0, 0.0, 1.5), 3.0)
+    assert loc.pose(2, 3.25).x == pytest.approx(1.75)  # type: ignore[union-attr]
 
 
 @pytest.mark.parametrize(
