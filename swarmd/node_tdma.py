@@ -93,7 +93,8 @@ class NodeTdma:
         self.clock = RadioClock()
         self.core: TdmaNode | None = None
         self._next: Transmission | None = None
-        #: Planned transmissions whose slot had passed when the loop got to them.
+        #: Planned transmissions whose slot had passed when the loop got to them (every one
+        #: of them, after a stall: not one per late wake-up).
         self.late_tx = 0
 
     def due(self, radio_ticks: int) -> tuple[Transmission | None, float, bool]:
@@ -107,15 +108,19 @@ class NodeTdma:
             core = self.core = TdmaNode(self.address, self.config, now)
         send = None
         planned = self._next
+        #: Transmissions from here to ``now`` were not reached in time (counted in late_tx).
+        missed_from = None
         if planned is not None and planned.start - self.lead_s <= now + _EARLY_S:
             self._next = None
             if planned.start < now - self.config.slot_s / 2:
-                self.late_tx += 1  # its slot is over: sending it would hit another's
+                missed_from = planned.start  # its slot is over: sending it would hit another's
             else:
                 send = planned
         after = now if send is None else send.start + 1e-9
         new_frame = False
         while True:
+            if missed_from is not None:  # it, and every later one the loop slept through
+                self.late_tx += len(core.transmissions(missed_from, min(now, core.get_timer())))
             ahead = core.transmissions(max(after, core.frame_start), core.get_timer())
             if ahead:
                 self._next = ahead[0]
@@ -127,6 +132,8 @@ class NodeTdma:
             core.handle_timer(frame_at)  # a lead early: its first slots are prepared ahead
             core.events()  # the runtime publishes the state itself, once per frame
             new_frame = True
+            if send is None and frame_at < now:  # a frame begun while the loop slept
+                missed_from = frame_at
         wake = (self._next.start if self._next is not None else core.get_timer()) - self.lead_s
         return send, max(wake - now, 0.0), new_frame
 

@@ -60,7 +60,29 @@ def test_a_slot_the_loop_reached_too_late_is_dropped_and_counted() -> None:
     tdma = NodeTdma(2, cfg, lead_s=0.005)
     tdma.due(_ticks(1.0))
     tx, _, _ = tdma.due(_ticks(1.0302))  # slot 2 ended 10 ms ago
-    assert tx is None and tdma.late_tx == 1
+    assert tx is None and tdma.late_tx == 2  # its own frame at 1.0102 and join beacon at 1.0152
+
+
+@pytest.mark.parametrize(("stall_s", "missed"), [(0.025, 2), (0.1, 10), (0.3, 30)])
+def test_every_slot_a_stalled_loop_slept_through_is_counted(stall_s: float, missed: int) -> None:
+    """Not one per late wake-up: a 300 ms stall misses 30 slots, across frames."""
+    cfg = TdmaConfig(n_slots=4, slot_s=0.01, guard_s=0.0002, listen_frames=0)
+
+    def run(stall: float) -> tuple[NodeTdma, list[float]]:
+        tdma, now, sent, stalled = NodeTdma(2, cfg, lead_s=0.005), 1.0, [], False
+        while now < 1.8:
+            tx, wait, _ = tdma.due(_ticks(now))
+            if tx is not None:
+                sent.append(tx.start)
+            now += max(wait, 1e-6)
+            if stall and not stalled and now >= 1.3:
+                now, stalled = now + stall, True
+        return tdma, sent
+
+    _, ideal = run(0.0)
+    tdma, stalled = run(stall_s)
+    assert len(ideal) - len(stalled) == missed
+    assert tdma.late_tx == missed
 
 
 @pytest.mark.parametrize("jump_s", [-2.0, -0.5, 2.0])
