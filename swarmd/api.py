@@ -151,6 +151,12 @@ class TdmaPayload(_NodePayload):
     late_tx: int = _f(
         "planned slot transmissions dropped: the loop reached them after their slot", ge=0
     )
+    clock_jumps: int = _f(
+        "times the radio's clock jumped back (over 0.1 s): the schedule went on from the "
+        "last reading",
+        ge=0,
+        default=0,
+    )
 
 
 class BackendHealthPayload(BaseModel):

@@ -623,7 +623,7 @@ class Node:
                 slot_s=cfg.slot_s, guard_s=cfg.guard_s, frame_s=cfg.frame_s,
                 send_slots=sorted(core.send_slots), candidate_slots=sorted(core.candidate_slots),
                 converged=core.converged, root=core.root, neighbors=neighbors,
-                late_tx=self.tdma.late_tx,
+                late_tx=self.tdma.late_tx, clock_jumps=self.tdma.clock.jumps,
             ),
         )  # fmt: skip
 

@@ -97,7 +97,8 @@ def swarm() -> Iterator[Swarm]:
         session.declare_subscriber(f"swarmd/{SWARM}/{what}", sw.on_sample)
         for what in ("*/tdma", "*/range", "world/truth")
     ]
-    sw.spawn("world", "--swarm", SWARM, "--nodes", str(len(NODES)), "--connect", sw.endpoint)
+    sw.spawn("world", "--swarm", SWARM, "--nodes", str(len(NODES)), "--connect", sw.endpoint,
+             env={"SWARMD_FAULTS__CONTROL": "true"})  # fmt: skip
     # Each slot's frame is handed to the backend 20 ms ahead (two slots), not the default 5:
     # a request crosses the router to the world, and on a loaded host that takes more than
     # 5 ms now and then (docs/benchmarks.md § Slots on air).
@@ -154,3 +155,25 @@ def test_eight_nodes_converge_to_a_conflict_free_schedule_and_range_in_it(swarm:
     assert at_time > 8 * 2 * 3  # every node, both cycles, several frames
     assert late <= 0.05 * (at_time + late), (at_time, moved, late)
     assert moved <= late + 1, (at_time, moved, late)  # + 1: a refusal just before the window
+
+
+def test_a_node_whose_radio_clock_jumps_back_keeps_its_slots(swarm: Swarm) -> None:
+    """Node 3's counter jumps 2 s back: it goes on in its slots (it used to fall silent for
+    the 2 s, and its neighbours released its slots), and its ``tdma`` payload counts it."""
+    assert wait(swarm.settled, 60), {a: (p.send_slots, p.converged) for a, p in swarm.tdma.items()}
+    replies = list(swarm.session.get(
+        f"swarmd/{SWARM}/world/control/clock", payload=json.dumps({"node": 3, "jump_ticks":
+        -2 * 499_200_000 * 128}), timeout=5.0))  # fmt: skip
+    assert len(replies) == 1 and replies[0].ok is not None, replies
+    with swarm.lock:
+        slots = {a: p.send_slots for a, p in swarm.tdma.items()}
+        swarm.ranges.clear()
+    jumped = lambda: swarm.tdma[3].clock_jumps == 1  # noqa: E731
+    assert wait(jumped, 5.0), swarm.tdma[3]
+    time.sleep(1.0)  # 4 frames of 240 ms: a silent node's slots would be released by now
+    with swarm.lock:
+        tdma = dict(swarm.tdma)
+        ranges = set(swarm.ranges)
+    assert {a: p.send_slots for a, p in tdma.items()} == slots
+    assert all(p.converged for p in tdma.values())
+    assert {(a, 3) for a in NODES if a != 3} <= ranges, ranges  # everyone still hears 3
