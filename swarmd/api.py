@@ -25,7 +25,8 @@ Key space, for swarm ``<swarm>`` and node ``<node>`` (its decimal address):
 
 from __future__ import annotations
 
-from typing import Any, Literal
+import json
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -40,6 +41,40 @@ def key(swarm: str, node: int | str, leaf: str) -> str:
 def world_key(swarm: str, leaf: str) -> str:
     """``swarmd/<swarm>/world/<leaf>``."""
     return f"{PREFIX}/{swarm}/world/{leaf}"
+
+
+_P = TypeVar("_P", bound=BaseModel)
+
+
+def _not_a_number(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def parse_json(data: bytes | str) -> Any:
+    """JSON as RFC 8259 defines it: the NaN and Infinity that Python (and pydantic) accept
+    are refused, because a browser's ``JSON.parse`` refuses the whole message for them."""
+    return json.loads(data, parse_constant=_not_a_number)
+
+
+def parse_payload(model: type[_P], data: bytes | str) -> _P:
+    """A received sample validated against its payload model (ValueError if it is not one).
+
+    What every reader of the API uses, so that what it shows or records is what the
+    schemas say: a ``NaN`` from a rogue publisher is refused like any other bad value.
+    """
+    return model.model_validate(parse_json(data))
+
+
+def node_address(segment: str) -> int | None:
+    """The node address a key's ``<node>`` segment names (1..254, in ASCII digits), or None.
+
+    ``str.isdigit`` is not enough: it holds for "²", which ``int`` refuses.
+    """
+    if 1 <= len(segment) <= 3 and segment.isascii() and segment.isdigit():
+        address = int(segment)
+        if 1 <= address <= 254:
+            return address
+    return None
 
 
 def _f(description: str, **kw: Any) -> Any:

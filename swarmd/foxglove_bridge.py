@@ -28,6 +28,7 @@ subscribed client from its own threads). The scene goes out at ``scene_hz``.
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import sys
 import threading
@@ -39,6 +40,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from swarmd.api import PAYLOADS, HealthPayload, RangePayload
 from swarmd.observe import LiveState, NodeRow, Sample, observe, parse_key
+
+log = logging.getLogger("swarmd.foxglove")
 
 #: Node colours (RGB, 0..1), by address modulo their number: matplotlib's tab10.
 PALETTE = (
@@ -100,6 +103,8 @@ class Bridge:
         self.state = LiveState(swarm)
         self.context = context
         self.scene_period_s = 1.0 / scene_hz
+        #: Samples whose handling raised (the first is logged): the bridge goes on.
+        self.failed = 0
         self.scene = SceneUpdateChannel("/scene", context=context)
 
         def json_channel(topic: str, name: str, model: type[BaseModel]) -> foxglove.Channel:
@@ -271,7 +276,12 @@ def run_bridge(
             else:
                 if sample is None:
                     return
-                bridge.handle(sample)
+                try:
+                    bridge.handle(sample)
+                except Exception:  # a sample no view expected: count it, keep the bridge
+                    bridge.failed += 1
+                    if bridge.failed == 1:
+                        log.exception("swarmd foxglove: a sample could not be handled")
             now = time.time()
             if now >= due:
                 due = bridge.tick(now)

@@ -29,11 +29,20 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import FrameType
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from swarmd.api import PAYLOADS, PREFIX, HealthPayload, RangePayload, TruthPayload
+from swarmd.api import (
+    PAYLOADS,
+    PREFIX,
+    HealthPayload,
+    RangePayload,
+    TruthPayload,
+    node_address,
+    parse_json,
+    parse_payload,
+)
 
 #: Leaves every node may publish, in the order the views list them.
 NODE_LEAVES = ("range", "neighbors", "health", "relpose", "tdma")
@@ -41,6 +50,8 @@ NODE_LEAVES = ("range", "neighbors", "health", "relpose", "tdma")
 WORLD_LEAVES = ("truth",)
 #: Window of the distance rate, s.
 RATE_WINDOW_S = 5.0
+
+_V = TypeVar("_V")
 
 
 class Sample(NamedTuple):
@@ -219,6 +230,16 @@ def _entries(payload: Mapping[str, Any]) -> Iterator[Mapping[str, Any]]:
             yield from (item for item in value if isinstance(item, dict))
 
 
+def _by_address(values: Mapping[str, _V]) -> dict[int, _V]:
+    """A truth table keyed by address: keys that are not node addresses are left out."""
+    out = {}
+    for key, value in values.items():
+        address = node_address(key)
+        if address is not None:
+            out[address] = value
+    return out
+
+
 def relpose_estimates(payload: Mapping[str, Any]) -> list[Estimate]:
     """The estimates in a ``relpose`` payload: entries with ``peer``, ``x``, ``y`` (``yaw``).
 
@@ -336,8 +357,8 @@ class LiveState:
         if leaf == "alive":
             if who == "world":
                 self.world_alive = not sample.deleted
-            elif who.isdigit():
-                self.node(int(who)).alive = not sample.deleted
+            elif (alive := node_address(who)) is not None:
+                self.node(alive).alive = not sample.deleted
             return None
         if sample.deleted:
             return None
@@ -345,32 +366,32 @@ class LiveState:
             if leaf != "truth":
                 return None
             try:
-                truth = TruthPayload.model_validate_json(sample.payload)
-            except ValidationError:
+                truth = parse_payload(TruthPayload, sample.payload)
+            except ValueError:  # a ValidationError is one too
                 self._reject(leaf)
                 return None
-            self.truth = {int(a): p for a, p in truth.positions.items() if a.isdigit()}
-            self.truth_yaw = {int(a): y for a, y in (truth.yaws or {}).items() if a.isdigit()}
+            self.truth = _by_address(truth.positions)
+            self.truth_yaw = _by_address(truth.yaws or {})
             self.truth_t = truth.t
             return truth
-        if not who.isdigit() or leaf not in NODE_LEAVES:
+        address = node_address(who)
+        if address is None or leaf not in NODE_LEAVES:
             return None
-        address = int(who)
         try:
             if leaf == "range":
-                r = RangePayload.model_validate_json(sample.payload)
+                r = parse_payload(RangePayload, sample.payload)
                 self._add_range(address, r, now)
                 return r
             if leaf == "health":
-                h = HealthPayload.model_validate_json(sample.payload)
+                h = parse_payload(HealthPayload, sample.payload)
                 view = self.node(address)
                 view.health, view.health_at = h, now
                 return h
             if leaf in ("relpose", "tdma"):
                 return self._reserved(address, leaf, sample.payload)
             model = model_for(leaf)
-            return None if model is None else model.model_validate_json(sample.payload)
-        except (ValidationError, ValueError):
+            return None if model is None else parse_payload(model, sample.payload)
+        except ValueError:  # a ValidationError is one too
             self._reject(leaf)
             return None
 
@@ -388,18 +409,15 @@ class LiveState:
             self.ranges.popleft()
 
     def _reserved(self, address: int, leaf: str, payload: bytes) -> dict[str, Any]:
-        import json
-
-        obj = json.loads(payload)
+        obj = parse_json(payload)
         if not isinstance(obj, dict):
             raise ValueError("not a JSON object")
         model = model_for(leaf)
         if model is not None:  # once the leaf has a schema, hold it to it
             model.model_validate(obj)
         view = self.node(address)
-        if leaf == "relpose":
-            for estimate in relpose_estimates(obj):
-                view.estimates[estimate.peer] = estimate
+        if leaf == "relpose":  # every peer the node tracks: one it dropped is gone
+            view.estimates = {e.peer: e for e in relpose_estimates(obj)}
         elif leaf == "tdma":
             view.slots = tdma_slots(obj)
         return obj

@@ -30,10 +30,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, TextIO
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from swarmd import __version__
-from swarmd.api import PAYLOADS
+from swarmd.api import PAYLOADS, node_address, parse_json
 from swarmd.observe import Sample, observe, parse_key
 from swarmd.trace import MCAP_FRAME_SCHEMA
 
@@ -213,13 +213,15 @@ class Recorder:
         if leaf == "alive":
             return
         try:
-            obj = json.loads(sample.payload)
+            obj = parse_json(sample.payload)  # NaN and Infinity are not JSON: refused
             if not isinstance(obj, dict):
                 raise ValueError("not a JSON object")
+            if who != "world" and node_address(who) != obj.get("node"):
+                raise ValueError("the key's node is not the payload's")
             model = PAYLOADS.get(leaf)
             if model is not None:
                 model.model_validate(obj)
-        except (ValueError, ValidationError):  # JSONDecodeError is a ValueError
+        except ValueError:  # JSONDecodeError and ValidationError are ValueErrors
             self.stats.drop(f"{leaf}:invalid")
             return
         t = obj.get("t")

@@ -24,8 +24,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
-from pydantic import ValidationError
-
 from swarmd.api import (
     PREFIX,
     HealthPayload,
@@ -33,6 +31,8 @@ from swarmd.api import (
     RangePayload,
     TdmaPayload,
     TruthPayload,
+    node_address,
+    parse_payload,
 )
 
 #: Window of the distance rate, s.
@@ -117,15 +117,14 @@ def apply(state: WatchState, key: str, payload: bytes, *, deleted: bool, now: fl
             state.world_alive = not deleted
         elif leaf == "truth" and not deleted:
             try:
-                truth = TruthPayload.model_validate_json(payload)
-            except ValidationError:
+                truth = parse_payload(TruthPayload, payload)
+            except ValueError:  # a ValidationError is one too
                 state.rejected += 1
                 return
             state.truth, state.truth_received = dict(truth.positions), now
         return
-    try:
-        address = int(who)
-    except ValueError:
+    address = node_address(who)
+    if address is None:
         return
     if leaf == "alive":
         state.node(address).alive = not deleted
@@ -134,7 +133,7 @@ def apply(state: WatchState, key: str, payload: bytes, *, deleted: bool, now: fl
         return
     try:
         if leaf == "range":
-            r = RangePayload.model_validate_json(payload)
+            r = parse_payload(RangePayload, payload)
             view = state.node(address)
             view.range_times.append(now)
             while view.range_times[0] < now - RATE_WINDOW_S:
@@ -143,16 +142,16 @@ def apply(state: WatchState, key: str, payload: bytes, *, deleted: bool, now: fl
                 view.first_range = now
             state.pairs[(address, r.peer)] = PairView(r.distance_m, now)
         elif leaf == "health":
-            h = HealthPayload.model_validate_json(payload)
+            h = parse_payload(HealthPayload, payload)
             view = state.node(address)
             view.backend, view.backend_state = h.backend.name, h.backend.state
             view.frames_sent, view.frames_received = h.frames_sent, h.frames_received
             view.distances, view.uptime_s = h.distances, h.uptime_s
         elif leaf == "tdma":
-            state.tdma[address] = TdmaPayload.model_validate_json(payload)
+            state.tdma[address] = parse_payload(TdmaPayload, payload)
             state.node(address)
         elif leaf == "neighbors":
-            n = NeighborsPayload.model_validate_json(payload)
+            n = parse_payload(NeighborsPayload, payload)
             state.node(address)
             for entry in n.neighbors:
                 # Range samples are fresher; neighbours only fill pairs not seen yet.
@@ -160,7 +159,7 @@ def apply(state: WatchState, key: str, payload: bytes, *, deleted: bool, now: fl
                     state.pairs[(address, entry.peer)] = PairView(entry.distance_m, now)
         else:
             return
-    except ValidationError:
+    except ValueError:  # a ValidationError is one too
         state.rejected += 1
         return
     state.node(address).last_seen = now

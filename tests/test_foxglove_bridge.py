@@ -144,6 +144,44 @@ def test_live_state_counts_what_it_cannot_read() -> None:
     assert relpose_estimates({"peers": [{"peer": 300, "x": 1, "y": 2}, {"peer": 2, "x": 1}]}) == []
 
 
+HEALTH = {
+    "node": 1, "t": T, "uptime_s": 1.0, "frames_sent": 1, "frames_received": 1,
+    "frames_processed": 1, "dropped": {}, "distances": 1, "late_tx": 0, "loop_lag_ms": 0.1,
+    "backend": {"name": "zenoh", "state": "up", "tx_requested": 1, "tx_done": 1,
+                "tx_failed": {}, "rx_frames": 1, "dropped": {}, "reconnects": 0, "detail": ""},
+}  # fmt: skip
+
+
+def test_what_a_rogue_publisher_sends_is_refused_and_the_views_go_on() -> None:
+    """Keys that are not node addresses, NaN, and a node that stops tracking a peer."""
+    import foxglove
+
+    bridge = Bridge("s", foxglove.Context())
+    state = bridge.state
+    assert state.apply(sample("swarmd/s/1/health", HEALTH)) is not None
+    for who in ("²", "0", "255", "0001", "+1"):  # "²".isdigit(), but int("²") raises
+        bridge.handle(sample(f"swarmd/s/{who}/health", HEALTH))
+        bridge.handle(sample(f"swarmd/s/{who}/alive", b""))
+    assert sorted(state.nodes) == [1]
+    nan = json.dumps({**HEALTH, "loop_lag_ms": float("nan")}).encode()  # "NaN": not JSON
+    assert b"NaN" in nan
+    assert state.apply(sample("swarmd/s/1/health", nan)) is None
+    assert state.rejected == {"health": 1}
+    state.apply(sample("swarmd/s/world/truth", {"node": "world", "t": T, "positions": {
+        "1": [1.0, 2.0, 0.5], "²": [0.0, 0.0, 0.0], "7": [float("inf"), 0.0, 0.0]}}))  # fmt: skip
+    assert state.truth == {}  # the whole sample refused: Infinity is not JSON either
+
+    def relpose(*peers: int) -> dict[str, Any]:
+        return {"node": 1, "t": T, "peers": [
+            {"peer": p, "x": 1.0, "y": 0.0, "z": 0.0, "yaw": 0.0, "cov": [1, 0, 0, 1, 0, 1],
+             "updated": T} for p in peers]}  # fmt: skip
+
+    state.apply(sample("swarmd/s/1/relpose", relpose(2, 3)))
+    state.apply(sample("swarmd/s/1/relpose", relpose(3)))  # 2 is no longer tracked
+    assert sorted(state.nodes[1].estimates) == [3]
+    assert bridge.failed == 0
+
+
 @pytest.fixture(scope="module")
 def bridge(tmp_path_factory: pytest.TempPathFactory) -> Iterator[int]:
     tmp: Path = tmp_path_factory.mktemp("foxglove")

@@ -89,6 +89,11 @@ def test_one_channel_per_key_with_the_payloads_json_schemas() -> None:
         Sample("swarmd/s/2/range", b"not json", False, ns + 4),
         Sample("swarmd/s/1/relpose", b'{"node": 1, "t": 1.0, "peers": []}', False, ns + 5),
         Sample("swarmd/other/1/range", _payload("range", 1, t), False, ns + 6),  # another swarm
+        # NaN is not JSON (a browser or another MCAP reader refuses it), and a sample must be
+        # filed under its own node: both refused.
+        Sample("swarmd/s/1/range", _payload("range", 1, t).replace(b"2.0", b"NaN"), False, ns),
+        Sample("swarmd/s/3/range", _payload("range", 1, t), False, ns),
+        Sample("swarmd/s/foo/range", _payload("range", 1, t), False, ns),
         Sample("swarmd/s/world/medium/air", encode_air(1, 1, "ok", tx_ts=9, frame=frame(1, 1),
                                                        deliveries=[(2, 10, None, None)]),
                False, ns + 7),
@@ -96,7 +101,7 @@ def test_one_channel_per_key_with_the_payloads_json_schemas() -> None:
     for sample in samples:
         recorder.submit(sample)
     stats = recorder.close()
-    assert stats.dropped == {"range:invalid": 2}
+    assert stats.dropped == {"range:invalid": 5}
     assert stats.frames == 1
     reader = make_reader(io.BytesIO(stream.getvalue()))
     summary = reader.get_summary()

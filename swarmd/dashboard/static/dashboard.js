@@ -97,14 +97,20 @@ function drawMap() {
   const scale = Math.min(canvas.width, canvas.height) / span;
   const px = (x) => canvas.width / 2 + (x - cx) * scale;
   const py = (y) => canvas.height / 2 - (y - cy) * scale;
-  // A 1 m grid.
+  // A grid of 1 m, or of a power of ten once that would be more than 40 lines (an
+  // estimate gone far off must not make the page draw billions of them).
+  const step = Math.pow(10, Math.max(0, Math.ceil(Math.log10(2 * span / 40))));
   ctx.strokeStyle = "rgba(128,128,128,0.2)";
   ctx.lineWidth = 1;
-  for (let gx = Math.floor(cx - span); gx <= cx + span; gx++) {
-    ctx.beginPath(); ctx.moveTo(px(gx), 0); ctx.lineTo(px(gx), canvas.height); ctx.stroke();
-  }
-  for (let gy = Math.floor(cy - span); gy <= cy + span; gy++) {
-    ctx.beginPath(); ctx.moveTo(0, py(gy)); ctx.lineTo(canvas.width, py(gy)); ctx.stroke();
+  if (Number.isFinite(step)) {
+    for (let k = Math.floor((cx - span) / step); k * step <= cx + span; k++) {
+      const gx = k * step;
+      ctx.beginPath(); ctx.moveTo(px(gx), 0); ctx.lineTo(px(gx), canvas.height); ctx.stroke();
+    }
+    for (let k = Math.floor((cy - span) / step); k * step <= cy + span; k++) {
+      const gy = k * step;
+      ctx.beginPath(); ctx.moveTo(0, py(gy)); ctx.lineTo(canvas.width, py(gy)); ctx.stroke();
+    }
   }
   const alive = new Map(view.nodes.map((n) => [n.node, n.alive]));
   for (const [x, y, node, filled, origin] of marks) {
@@ -230,7 +236,13 @@ function setStatus(state, text) {
 }
 
 function onMessage(event) {
-  const msg = JSON.parse(event.data);
+  let msg;
+  try {
+    msg = JSON.parse(event.data);
+  } catch (err) {  // one bad update must not stop the page: the next one may be fine
+    console.error("swarmd dashboard: an update that is not JSON", err);
+    return;
+  }
   view.swarm = msg.swarm;
   view.nodes = msg.nodes;
   view.estimates = msg.estimates;
