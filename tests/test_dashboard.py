@@ -9,6 +9,7 @@ left in ``test-artifacts/dashboard.png``.
 
 from __future__ import annotations
 
+import asyncio
 import re
 import socket
 import time
@@ -76,6 +77,34 @@ def test_each_client_gets_the_distances_it_has_not_seen_once() -> None:
     assert len(json.loads(text)["ranges"]) == 1
     text, _ = hub.message(cursor, ns / 1e9)
     assert json.loads(text)["ranges"] == []
+
+
+async def test_a_stalled_page_delays_no_other_and_is_dropped() -> None:
+    """Updates go to every page at once; one that does not take its update in time is dropped."""
+
+    class Page:
+        def __init__(self, stalls: bool) -> None:
+            self.stalls = stalls
+            self.got: list[str] = []
+            self.closed = False
+
+        async def send_text(self, text: str) -> None:
+            if self.stalls:
+                await asyncio.Event().wait()  # never taken
+            self.got.append(text)
+
+        async def close(self) -> None:
+            self.closed = True
+
+    hub = Hub("s")
+    stalled, fine = Page(stalls=True), Page(stalls=False)
+    hub.clients = {stalled: 0, fine: 0}
+    sending = asyncio.ensure_future(hub.send_all(time.time()))
+    for _ in range(10):
+        await asyncio.sleep(0)
+    assert len(fine.got) == 1 and not sending.done()  # served while the other still stalls
+    await sending  # the stalled page times out (SEND_TIMEOUT_S) and is dropped
+    assert list(hub.clients) == [fine] and stalled.closed
 
 
 def test_the_page_needs_nothing_from_outside() -> None:

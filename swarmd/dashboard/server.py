@@ -91,14 +91,19 @@ class Hub:
         """Send every client its update every ``period_s``; drop the ones that cannot keep up."""
         while True:
             await asyncio.sleep(period_s)
-            now = time.time()
-            for ws in list(self.clients):
-                try:
-                    await self.send(ws, now)
-                except Exception:  # closed, or too slow: it reconnects and starts afresh
-                    self.clients.pop(ws, None)
-                    with contextlib.suppress(Exception):
-                        await ws.close()
+            await self.send_all(time.time())
+
+    async def send_all(self, now: float) -> None:
+        """One update to every client, all at once: a stalled page delays no other."""
+        clients = list(self.clients)
+        results = await asyncio.gather(
+            *(self.send(ws, now) for ws in clients), return_exceptions=True
+        )
+        for ws, result in zip(clients, results, strict=True):
+            if isinstance(result, Exception):  # closed, or too slow: it reconnects afresh
+                self.clients.pop(ws, None)
+                with contextlib.suppress(Exception):
+                    await ws.close()
 
 
 def make_app(hub: Hub) -> Any:
