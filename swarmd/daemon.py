@@ -80,11 +80,23 @@ def _zenoh_reason(exc: BaseException) -> str:
 
 
 def install_stop_handlers(stop: asyncio.Event) -> None:
-    """SIGTERM and SIGINT set ``stop`` (the loop then winds everything down)."""
+    """SIGTERM and SIGINT set ``stop`` (the loop then winds everything down).
+
+    The first SIGTERM also has SIGTERM ignored from then on: the stop is under way, and
+    one repeated during the wind-down (systemd, a supervisor) must not turn a clean exit
+    into death by signal. asyncio would put back the default, death, when its loop
+    closes, before ``cli.main`` ignores it for the interpreter's teardown.
+    """
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
+
+    def on_term() -> None:
+        stop.set()
+        loop.remove_signal_handler(signal.SIGTERM)  # its reset to the default happens now
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+    for sig, handler in ((signal.SIGTERM, on_term), (signal.SIGINT, stop.set)):
         with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(sig, stop.set)
+            loop.add_signal_handler(sig, handler)
 
 
 def enter_realtime(priority: int) -> None:
