@@ -83,7 +83,6 @@ import heapq
 import json
 import logging
 import math
-import signal
 import struct
 import time
 from pathlib import Path
@@ -104,7 +103,7 @@ from swarmd.backends.medium_wire import (
 )
 from swarmd.backends.zenoh_medium import direct_callback, medium_publisher_options
 from swarmd.config import DronesSection, WorldConfig
-from swarmd.daemon import open_session
+from swarmd.daemon import install_stop_handlers, open_session
 from swarmd.mac.dstwr import SPEED_OF_LIGHT, TS_MASK
 from swarmd.sim.clock import NodeClock
 from swarmd.sim.drones import (
@@ -883,16 +882,9 @@ async def run_world(
         except (ValueError, OSError) as exc:
             log.error("world configuration: %s", exc)
             return 2
-    loop = asyncio.get_running_loop()
-    signals: list[signal.Signals] = []
-    if stop is None:
+    if stop is None:  # the process's own world: stopped like every other swarmd process
         stop = asyncio.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                loop.add_signal_handler(sig, stop.set)
-            except (NotImplementedError, RuntimeError, ValueError):
-                continue  # not the main thread, or no signals on this platform
-            signals.append(sig)
+        install_stop_handlers(stop)
     starting = asyncio.ensure_future(world.start())
     stopping = asyncio.ensure_future(stop.wait())
     try:
@@ -908,5 +900,3 @@ async def run_world(
         for task in (starting, stopping):
             task.cancel()
         await world.close()
-        for sig in signals:
-            loop.remove_signal_handler(sig)
